@@ -1,0 +1,25 @@
+"""Build script for the vkd_env ament_python package."""
+from setuptools import find_packages, setup
+
+PACKAGE = "vkd_env"
+
+setup(
+    name=PACKAGE,
+    version="0.1.0",
+    packages=find_packages(exclude=["test", "test.*"]),
+    data_files=[
+        ("share/ament_index/resource_index/packages", ["resource/" + PACKAGE]),
+        ("share/" + PACKAGE, ["package.xml"]),
+    ],
+    install_requires=["setuptools"],
+    zip_safe=False,
+    maintainer="vkd developers",
+    maintainer_email="dev@vkd.invalid",
+    description="Pixel environments and env_node",
+    license="Apache-2.0",
+    entry_points={
+        "console_scripts": [
+            "env_node = vkd_env.env_node:main",
+        ],
+    },
+)

@@ -1,0 +1,153 @@
+"""The ``vkd`` command: every step of the staged-KD workflow, one subcommand each.
+
+Arguments are declared here (so ``vkd --help`` is instant); each subcommand's work
+lives in its own module and is imported only when that subcommand runs. A user
+mistake surfaces as :class:`vkd_env.errors.VkdError`, printed without a traceback.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from typing import Callable
+
+from vkd_env.errors import VkdError
+
+ENVS = ("cartpole", "acrobot")
+HEADS = ("d512", "d16", "d8", "angle", "amplitude")
+EXIT_USER_ERROR = 2
+EXIT_NOT_IMPLEMENTED = 3
+
+
+def _target(spec: str) -> Callable[[argparse.Namespace], int]:
+    """Bind ``module:function`` lazily, so heavy imports happen only for the command run."""
+
+    def call(args: argparse.Namespace) -> int:
+        module, func = spec.split(":")
+        return getattr(importlib.import_module(module), func)(args)
+
+    return call
+
+
+def _pending(command: str, issue: int) -> Callable[[argparse.Namespace], int]:
+    def call(_args: argparse.Namespace) -> int:
+        print(f"vkd {command}: not implemented yet (tracked in issue #{issue}).", file=sys.stderr)
+        return EXIT_NOT_IMPLEMENTED
+
+    return call
+
+
+def _seed(p: argparse.ArgumentParser, default: int = 0) -> None:
+    p.add_argument("--seed", type=int, default=default, help=f"random seed (default {default})")
+
+
+def _json(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--json", action="store_true", help="print machine-readable JSON instead of a table")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="vkd",
+        description="vkd: distil visual control policies into compact classical and quantum heads, "
+        "and deploy them over ROS 2. Typical order: teacher -> record -> distill -> report -> "
+        "deploy (`ros2 run vkd_policy head_node --ros-args -p head:=angle`).",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+
+    p = sub.add_parser("teacher", help="train a visual teacher (direct pixel RL, or the staged route)")
+    p.add_argument("--env", choices=ENVS, required=True)
+    p.add_argument("--route", choices=("direct", "staged"), default="staged")
+    p.add_argument("--out", required=True, help="checkpoint path to write (.pt)")
+    _seed(p)
+    p.set_defaults(func=_pending("teacher", 5))
+
+    p = sub.add_parser("evaluate", help="evaluate a policy checkpoint in the pixel env (vectorised, greedy)")
+    p.add_argument("--policy", required=True)
+    p.add_argument("--env", choices=ENVS, required=True)
+    p.add_argument("--episodes", type=int, default=100)
+    _seed(p)
+    _json(p)
+    p.set_defaults(func=_pending("evaluate", 5))
+
+    p = sub.add_parser("record", help="record teacher rollouts over ROS 2 into an MCAP bag")
+    p.add_argument("--teacher", required=True)
+    p.add_argument("--env", choices=ENVS, required=True)
+    p.add_argument("--episodes", type=int, default=10)
+    p.add_argument("--out", required=True, help="bag directory to create (never overwritten)")
+    _seed(p)
+    p.set_defaults(func=_pending("record", 6))
+
+    p = sub.add_parser("bag", help="inspect, replay or repair recorded bags")
+    bag = p.add_subparsers(dest="bag_command", metavar="BAG_COMMAND", required=True)
+    for name, text in (("info", "episodes, steps, returns and provenance of a bag"),
+                       ("play", "replay recorded observations onto the observation topic"),
+                       ("repair", "rebuild index and metadata of a bag whose recorder was killed")):
+        q = bag.add_parser(name, help=text)
+        q.add_argument("path")
+        if name == "info":
+            _json(q)
+        q.set_defaults(func=_pending(f"bag {name}", 6))
+
+    p = sub.add_parser("agreement", help="action agreement and KL of a student against a recorded teacher")
+    p.add_argument("--bag", required=True)
+    p.add_argument("--policy", required=True)
+    p.set_defaults(func=_pending("agreement", 6))
+
+    p = sub.add_parser("distill", help="distil a head offline from KD bags and evaluate it")
+    p.add_argument("--bag", nargs="+", required=True)
+    p.add_argument("--head", choices=HEADS, required=True)
+    p.add_argument("--out", required=True)
+    _seed(p)
+    p.set_defaults(func=_pending("distill", 7))
+
+    p = sub.add_parser("sweep", help="run a grid of distillations (resumable)")
+    p.add_argument("config")
+    p.add_argument("--executor", choices=("local", "ray"), default="local")
+    p.add_argument("--jobs", type=int, default=1)
+    p.set_defaults(func=_pending("sweep", 7))
+
+    p = sub.add_parser("report", help="tables (Markdown, CSV) and figures from a results folder")
+    p.add_argument("results_dir")
+    p.add_argument("--out", required=True)
+    p.set_defaults(func=_pending("report", 7))
+
+    p = sub.add_parser("bench", help="side-by-side speed benchmarks, with ratios")
+    bench = p.add_subparsers(dest="bench_command", metavar="BENCH", required=True)
+    q = bench.add_parser("render", help="fast renderer vs gymnasium's reference render, both envs")
+    q.add_argument("--frames", type=int, default=2000, help="frames per renderer and env")
+    _seed(q)
+    _json(q)
+    q.set_defaults(func=_pending("bench render", 3))
+    for name, issue, text in (("heads", 4, "each head and backend: training step and inference latency"),
+                              ("dataset", 6, "bag reading: fast CDR path vs rosbags AnyReader"),
+                              ("loop", 8, "lockstep steps/s and latency over ROS vs in-process")):
+        q = bench.add_parser(name, help=text)
+        _seed(q)
+        _json(q)
+        q.set_defaults(func=_pending(f"bench {name}", issue))
+
+    p = sub.add_parser("demo", help="the whole pipeline at small scale (what `make demo` runs)")
+    _seed(p)
+    p.set_defaults(func=_target("vkd_train.demo:run"))
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return EXIT_USER_ERROR
+    try:
+        return int(args.func(args) or 0)
+    except VkdError as error:
+        print(f"vkd {args.command}: error: {error}", file=sys.stderr)
+        return EXIT_USER_ERROR
+    except KeyboardInterrupt:
+        print(f"vkd {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,19 @@
+"""The vkd command: help lists every subcommand; unfinished ones say so and fail."""
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+VKD = str(Path(sys.executable).parent / "vkd")
+
+
+def test_help_lists_the_subcommands():
+    out = subprocess.run([VKD, "--help"], capture_output=True, text=True, check=True).stdout
+    for cmd in ("teacher", "evaluate", "record", "bag", "agreement", "distill", "sweep", "report", "bench", "demo"):
+        assert f"    {cmd}" in out, cmd
+
+
+def test_user_mistakes_give_usage_errors_not_tracebacks():
+    done = subprocess.run([VKD, "evaluate", "--env", "pong"], capture_output=True, text=True)
+    assert done.returncode == 2 and "invalid choice" in done.stderr and "Traceback" not in done.stderr

@@ -1,0 +1,74 @@
+"""Loads the C kernels of the fast renderer (``_raster.c``), compiling them on first use.
+
+The library is built with the system C compiler into ``$VKD_CACHE`` (default
+``~/.cache/vkd``), keyed by the source's hash, and loaded with ctypes. Where no compiler
+is available the renderer falls back to its numpy kernels: same pixels, slower.
+"""
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import shutil
+import subprocess
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+SOURCE = Path(__file__).with_name("_raster.c")
+_DP = np.ctypeslib.ndpointer(dtype=np.float64, flags="C_CONTIGUOUS")
+_IP = np.ctypeslib.ndpointer(dtype=np.int32, flags="C_CONTIGUOUS")
+_I = ctypes.c_int
+_D = ctypes.c_double
+
+
+def _cache_dir() -> Path:
+    return Path(os.environ.get("VKD_CACHE", Path.home() / ".cache" / "vkd"))
+
+
+def _build() -> Path | None:
+    digest = hashlib.sha256(SOURCE.read_bytes()).hexdigest()[:16]
+    target = _cache_dir() / f"vkd_raster_{digest}.so"
+    if target.is_file():
+        return target
+    cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
+    if cc is None:
+        return None
+    target.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(suffix=".so", dir=target.parent)
+    os.close(fd)
+    try:
+        subprocess.run([cc, "-O3", "-shared", "-fPIC", "-o", tmp, str(SOURCE), "-lm"],
+                       check=True, capture_output=True, timeout=120)
+        os.replace(tmp, target)  # atomic: concurrent first uses never see a half-written file
+    except (OSError, subprocess.SubprocessError):
+        Path(tmp).unlink(missing_ok=True)
+        return None
+    return target
+
+
+def load():
+    """The ctypes library with typed functions, or None (then use the numpy kernels)."""
+    if os.environ.get("VKD_RASTER") == "numpy":
+        return None
+    path = _build()
+    if path is None:
+        return None
+    lib = ctypes.CDLL(str(path))
+    lib.vkd_fill_polygon.argtypes = [_DP, _I, _I, _IP, _IP, _I, _D, _I, _I]
+    lib.vkd_aa_line.argtypes = [_DP, _I, _I, _I, _I, _I, _I, _D, _I, _I]
+    lib.vkd_area_delta.argtypes = [_DP, _DP, _I, _I, _I, _I, _I, _IP, _DP, _IP, _DP, _DP, _I]
+    for f in (lib.vkd_fill_polygon, lib.vkd_aa_line, lib.vkd_area_delta):
+        f.restype = None
+    _V = ctypes.c_void_p
+    _U8 = np.ctypeslib.ndpointer(dtype=np.uint8, flags="C_CONTIGUOUS")
+    lib.vkd_canvas_new.argtypes = [_I, _I, _DP, _IP, _DP, _IP, _DP, _DP, _D]
+    lib.vkd_canvas_new.restype = _V
+    lib.vkd_canvas_free.argtypes = [_V]
+    lib.vkd_canvas_free.restype = None
+    lib.vkd_cartpole.argtypes = [_V, _DP, _I, _I, _DP, _I, _D, _D, _D, _U8]
+    lib.vkd_cartpole.restype = None
+    lib.vkd_acrobot.argtypes = [_V, _DP, _I, _I, _DP, _I, _D, _D, _U8]
+    lib.vkd_acrobot.restype = None
+    return lib

@@ -17,3 +17,15 @@ def test_help_lists_the_subcommands():
 def test_user_mistakes_give_usage_errors_not_tracebacks():
     done = subprocess.run([VKD, "evaluate", "--env", "pong"], capture_output=True, text=True)
     assert done.returncode == 2 and "invalid choice" in done.stderr and "Traceback" not in done.stderr
+
+
+def test_bench_render_prints_side_by_side_rates_and_ratios_as_json():
+    import json
+
+    done = subprocess.run([VKD, "bench", "render", "--frames", "60", "--json"], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    rows = json.loads(done.stdout)
+    assert [r["env"] for r in rows] == ["cartpole", "acrobot"]
+    for r in rows:
+        assert r["reference_fps"] > 0 and r["fast_fps"] > 0
+        assert abs(r["ratio"] - r["fast_fps"] / r["reference_fps"]) < 1e-9

@@ -118,7 +118,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--frames", type=int, default=2000, help="frames per renderer and env")
     _seed(q)
     _json(q)
-    q.set_defaults(func=_pending("bench render", 3))
+    q.set_defaults(func=_target("vkd_train.bench_render:run"))
     for name, issue, text in (("heads", 4, "each head and backend: training step and inference latency"),
                               ("dataset", 6, "bag reading: fast CDR path vs rosbags AnyReader"),
                               ("loop", 8, "lockstep steps/s and latency over ROS vs in-process")):

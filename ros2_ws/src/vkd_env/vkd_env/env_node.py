@@ -1,0 +1,264 @@
+"""``env_node``: serves a vkd pixel environment over ROS 2.
+
+Topic contract (README "Topic contract" has the table):
+
+* ``/vkd/observation`` (``sensor_msgs/Image``, published): the stacked observation of one
+  step, ``encoding="8UC4"``, 84x84, ``step=336``; channel k of a pixel is frame k of the
+  stack (oldest first), i.e. ``data`` is the uint8 [84, 84, 4] transpose of the env's
+  [4, 84, 84]. ``header.stamp`` is the step's stamp (unique, strictly increasing);
+  ``header.frame_id`` is ``vkd/<env>/<episode>/<t>``. Reliable, transient-local, depth 1:
+  a policy that (re)starts late still receives the observation it has to answer.
+* ``/vkd/action`` (``sensor_msgs/Joy``, subscribed): ``buttons[0]`` is the action,
+  ``axes`` may carry the logits; ``header.stamp`` must equal the observation's stamp.
+  Reliable, volatile, depth 10.
+* ``/vkd/episode`` (``diagnostic_msgs/DiagnosticArray``, published): one status per
+  finished episode with keys return, length, terminated, truncated, seed, episode;
+  stamped with the episode's last step. Reliable, depth 100.
+* ``/vkd/reset`` (``std_srvs/Trigger``): abandon the episode (reported with aborted=true)
+  and start the next one.
+* ``/diagnostics``: steps/s, time spent waiting for actions, rejected actions by kind.
+
+Modes: ``lockstep`` (default) publishes an observation, waits for the action whose stamp
+answers it, then steps: it never advances without an action and never applies a stale
+one. ``realtime`` steps at ``rate_hz`` holding the last valid action; late ticks are
+counted as missed deadlines.
+"""
+from __future__ import annotations
+
+import sys
+import time
+
+import numpy as np
+import rclpy
+from builtin_interfaces.msg import Time
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import Image, Joy
+from std_srvs.srv import Trigger
+
+from vkd_env.envs import ENV_IDS, MAX_STEPS, PixelEnv
+
+OBS_TOPIC, ACTION_TOPIC, EPISODE_TOPIC, RESET_SERVICE = "/vkd/observation", "/vkd/action", "/vkd/episode", "/vkd/reset"
+OBS_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST,
+                     durability=DurabilityPolicy.TRANSIENT_LOCAL)
+ACTION_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
+EPISODE_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
+
+
+def stamp_to_ns(stamp: Time) -> int:
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
+def ns_to_stamp(ns: int) -> Time:
+    return Time(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
+
+
+def observation_to_image(obs: np.ndarray, stamp_ns: int, frame_id: str) -> Image:
+    """[4, 84, 84] uint8 -> 8UC4 Image (channel k = frame k, oldest first)."""
+    msg = Image()
+    msg.header.stamp = ns_to_stamp(stamp_ns)
+    msg.header.frame_id = frame_id
+    msg.height, msg.width = int(obs.shape[1]), int(obs.shape[2])
+    msg.encoding = "8UC4"
+    msg.is_bigendian = 0
+    msg.step = msg.width * obs.shape[0]
+    msg.data = np.ascontiguousarray(obs.transpose(1, 2, 0)).tobytes()
+    return msg
+
+
+def image_to_observation(msg: Image) -> np.ndarray:
+    """8UC4 84x84 Image -> [4, 84, 84] uint8; ValueError naming the problem otherwise."""
+    if msg.encoding != "8UC4":
+        raise ValueError(f"encoding {msg.encoding!r}, expected '8UC4'")
+    if (msg.height, msg.width) != (84, 84):
+        raise ValueError(f"size {msg.height}x{msg.width}, expected 84x84")
+    if msg.step != 336 or len(msg.data) != 84 * 336:
+        raise ValueError(f"data length {len(msg.data)} (step {msg.step}), expected 28224 (step 336)")
+    return np.frombuffer(bytes(msg.data), dtype=np.uint8).reshape(84, 84, 4).transpose(2, 0, 1)
+
+
+class EnvNode(Node):
+    def __init__(self) -> None:
+        super().__init__("env_node")
+        ro = dict(read_only=True)
+        self.declare_parameter("env", "cartpole", ParameterDescriptor(
+            description=f"environment: {'|'.join(ENV_IDS)}", **ro))
+        self.declare_parameter("seed", 0, ParameterDescriptor(
+            description="seed of episode 0; episode k resets with seed + k", **ro))
+        self.declare_parameter("episodes", 0, ParameterDescriptor(
+            description="episodes to run, then exit (0 = forever)", integer_range=[IntegerRange(from_value=0, to_value=10**9, step=1)], **ro))
+        self.declare_parameter("mode", "lockstep", ParameterDescriptor(description="lockstep|realtime", **ro))
+        self.declare_parameter("rate_hz", 50.0, ParameterDescriptor(
+            description="step rate in realtime mode", floating_point_range=[FloatingPointRange(from_value=0.1, to_value=10000.0)], **ro))
+        self.declare_parameter("renderer", "fast", ParameterDescriptor(description="fast|gymnasium", **ro))
+        p = {n: self.get_parameter(n).value for n in ("env", "seed", "episodes", "mode", "rate_hz", "renderer")}
+        if p["env"] not in ENV_IDS or p["mode"] not in ("lockstep", "realtime") or p["renderer"] not in ("fast", "gymnasium"):
+            raise SystemExit(f"env_node: bad parameters {p}: env cartpole|acrobot, mode lockstep|realtime, renderer fast|gymnasium")
+        self.env_name, self.seed, self.episodes, self.mode = p["env"], int(p["seed"]), int(p["episodes"]), p["mode"]
+        self.env = PixelEnv(self.env_name, renderer=p["renderer"])
+        self.n_actions = int(self.env.action_space.n)
+
+        self.obs_pub = self.create_publisher(Image, OBS_TOPIC, OBS_QOS)
+        self.episode_pub = self.create_publisher(DiagnosticArray, EPISODE_TOPIC, EPISODE_QOS)
+        self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self.create_subscription(Joy, ACTION_TOPIC, self._on_action, ACTION_QOS)
+        self.create_service(Trigger, RESET_SERVICE, self._on_reset)
+
+        self.counts = {"steps": 0, "episodes": 0, "stale": 0, "out_of_range": 0, "malformed": 0, "missed_deadlines": 0}
+        self._warned: set[str] = set()
+        self.wait_s = 0.0
+        self._last_stamp = 0
+        self._diag_t, self._diag_steps = time.monotonic(), 0
+        self.done = False
+        self.episode = 0
+        self._start_episode()
+        if self.mode == "realtime":
+            self.period = 1.0 / float(p["rate_hz"])
+            self.held_action = 0
+            self._next_tick = time.monotonic() + self.period
+            self.create_timer(self.period, self._on_tick)
+        self.create_timer(1.0, self._publish_diagnostics)
+        self.get_logger().info(f"serving {ENV_IDS[self.env_name]} in {self.mode} mode, seed {self.seed}, "
+                               f"episodes {self.episodes or 'forever'}")
+
+    # --------------------------------------------------------------------- episode flow
+    def _new_stamp(self) -> int:
+        ns = max(self.get_clock().now().nanoseconds, self._last_stamp + 1)
+        self._last_stamp = ns
+        return ns
+
+    def _start_episode(self) -> None:
+        self.ep_seed = self.seed + self.episode
+        obs, _ = self.env.reset(seed=self.ep_seed)
+        self.ep_return, self.t = 0.0, 0
+        self._publish_obs(obs)
+
+    def _publish_obs(self, obs: np.ndarray) -> None:
+        self.pending = self._new_stamp()
+        self.published_at = time.monotonic()
+        self.obs_pub.publish(observation_to_image(obs, self.pending, f"vkd/{self.env_name}/{self.episode}/{self.t}"))
+
+    def _step(self, action: int) -> None:
+        self.wait_s += time.monotonic() - self.published_at
+        step_stamp = self.pending
+        obs, reward, terminated, truncated, _ = self.env.step(action)
+        self.t += 1
+        self.ep_return += reward
+        self.counts["steps"] += 1
+        truncated = truncated or self.t >= MAX_STEPS
+        if terminated or truncated:
+            self._finish_episode(step_stamp, terminated, truncated, aborted=False)
+        else:
+            self._publish_obs(obs)
+
+    def _finish_episode(self, stamp: int, terminated: bool, truncated: bool, aborted: bool) -> None:
+        values = {"return": self.ep_return, "length": self.t, "terminated": terminated, "truncated": truncated,
+                  "seed": self.ep_seed, "episode": self.episode, "aborted": aborted}
+        status = DiagnosticStatus(level=DiagnosticStatus.OK, name=f"vkd/episode/{self.episode}",
+                                  message=f"return {self.ep_return:g} in {self.t} steps", hardware_id=ENV_IDS[self.env_name],
+                                  values=[KeyValue(key=k, value=str(v).lower() if isinstance(v, bool) else str(v)) for k, v in values.items()])
+        msg = DiagnosticArray(status=[status])
+        msg.header.stamp = ns_to_stamp(stamp)
+        self.episode_pub.publish(msg)
+        self.counts["episodes"] += 1
+        self.episode += 1
+        if self.episodes and self.episode >= self.episodes:
+            self.done = True
+            self.pending = None
+            self.get_logger().info(f"finished {self.episode} episodes")
+            return
+        self._start_episode()
+
+    # --------------------------------------------------------------------- callbacks
+    def _reject(self, kind: str, detail: str) -> None:
+        self.counts[kind] += 1
+        if kind not in self._warned or self.counts[kind] % 100 == 0:
+            self._warned.add(kind)
+            self.get_logger().warning(f"rejected action ({kind}, {self.counts[kind]} so far): {detail}")
+
+    def _validate(self, msg: Joy) -> int | None:
+        if len(msg.buttons) != 1:
+            self._reject("malformed", f"buttons has {len(msg.buttons)} entries, expected exactly 1 (the action)")
+            return None
+        action = int(msg.buttons[0])
+        if not 0 <= action < self.n_actions:
+            self._reject("out_of_range", f"action {action} not in [0, {self.n_actions})")
+            return None
+        return action
+
+    def _on_action(self, msg: Joy) -> None:
+        if self.done:
+            return
+        action = self._validate(msg)
+        if action is None:
+            return
+        stamp = stamp_to_ns(msg.header.stamp)
+        if self.mode == "realtime":
+            self.held_action = action
+            return
+        if stamp != self.pending:
+            self._reject("stale", f"stamp {stamp} does not answer the pending observation {self.pending}")
+            return
+        self._step(action)
+
+    def _on_tick(self) -> None:
+        if self.done:
+            return
+        now = time.monotonic()
+        if now - self._next_tick > self.period:
+            self.counts["missed_deadlines"] += 1
+        self._next_tick = max(self._next_tick + self.period, now)
+        self._step(self.held_action)
+
+    def _on_reset(self, _request, response):
+        if self.done:
+            response.success, response.message = False, "all episodes are done"
+            return response
+        self._finish_episode(self.pending, terminated=False, truncated=False, aborted=True)
+        response.success, response.message = True, f"episode {self.episode} started (seed {self.seed + self.episode})"
+        return response
+
+    def _publish_diagnostics(self) -> None:
+        now = time.monotonic()
+        rate = (self.counts["steps"] - self._diag_steps) / max(now - self._diag_t, 1e-9)
+        self._diag_t, self._diag_steps = now, self.counts["steps"]
+        values = {"steps_per_s": f"{rate:.1f}", "wait_for_action_s": f"{self.wait_s:.3f}",
+                  "mean_wait_ms": f"{1000 * self.wait_s / max(self.counts['steps'], 1):.3f}",
+                  **{k: str(v) for k, v in self.counts.items()}, "mode": self.mode, "env": ENV_IDS[self.env_name]}
+        rejected = self.counts["stale"] + self.counts["out_of_range"] + self.counts["malformed"]
+        status = DiagnosticStatus(level=DiagnosticStatus.WARN if rejected else DiagnosticStatus.OK, name="vkd/env_node",
+                                  message=f"{rejected} rejected actions" if rejected else "ok", hardware_id="vkd",
+                                  values=[KeyValue(key=k, value=v) for k, v in values.items()])
+        msg = DiagnosticArray(status=[status])
+        msg.header.stamp = self.get_clock().now().to_msg()
+        self.diag_pub.publish(msg)
+
+
+def main(args: list[str] | None = None) -> int:
+    rclpy.init(args=args)
+    try:
+        node = EnvNode()
+    except SystemExit as error:
+        print(error, file=sys.stderr)
+        rclpy.try_shutdown()
+        return 2
+    try:
+        while rclpy.ok() and not node.done:
+            rclpy.spin_once(node, timeout_sec=0.1)
+        if node.done:  # let reliable subscribers take the last messages, then leave
+            end = time.monotonic() + 1.0
+            while rclpy.ok() and time.monotonic() < end:
+                rclpy.spin_once(node, timeout_sec=0.05)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -27,8 +27,10 @@ def _ros2() -> str:
     return str(Path(sys.executable).parent / "ros2")
 
 
-def test_head_node_parameter_is_readable_from_another_process(procs):
-    node = procs.start([_ros2(), "run", "vkd_policy", "head_node", "--ros-args", "-p", "head:=angle"])
+def test_head_node_parameter_is_readable_from_another_process(procs, tmp_path):
+    # an empty VKD_HOME: no checkpoints, so the node must start unconfigured and say what is missing
+    env = dict(os.environ, VKD_HOME=str(tmp_path))
+    node = procs.start([_ros2(), "run", "vkd_policy", "head_node", "--ros-args", "-p", "head:=angle"], env=env)
     reader = procs.python(GET_PARAM, "head")
     out, _ = reader.communicate(timeout=60)
     assert "VALUE angle" in out, out
@@ -88,8 +90,9 @@ def test_other_verbs_say_what_to_use_instead():
     assert "Traceback" not in done.stderr
 
 
-def test_ros2_param_set_is_refused_with_reason_for_invalid_head(procs):
-    node = procs.start([_ros2(), "run", "vkd_policy", "head_node", "--ros-args", "-p", "head:=d8"])
+def test_ros2_param_set_is_refused_with_reason_for_invalid_head(procs, tmp_path):
+    node = procs.start([_ros2(), "run", "vkd_policy", "head_node", "--ros-args", "-p", "head:=d8"],
+                       env=dict(os.environ, VKD_HOME=str(tmp_path)))
     done = subprocess.run([_ros2(), "param", "set", "/head_node", "head", "bogus", "--timeout", "20"],
                           capture_output=True, text=True, timeout=60)
     assert done.returncode == 1 and "not one of" in done.stdout, done.stdout + done.stderr

@@ -58,9 +58,17 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("teacher", help="train a visual teacher (direct pixel RL, or the staged route)")
     p.add_argument("--env", choices=ENVS, required=True)
     p.add_argument("--route", choices=("direct", "staged"), default="staged")
-    p.add_argument("--out", required=True, help="checkpoint path to write (.pt)")
+    p.add_argument("--out", required=True, help="checkpoint path to write (.pt); work files go to OUT.work/")
     _seed(p)
-    p.set_defaults(func=_pending("teacher", 5))
+    p.add_argument("--rounds", type=int, default=6, help="staged: at most this many DAgger rounds (default 6)")
+    p.add_argument("--updates", type=int, default=600, help="staged: Adam updates (batch 128) per DAgger round")
+    p.add_argument("--finetune-steps", type=int, default=20_000,
+                   help="staged: pixel PPO steps, run only if the bootstrap misses its target (0 = never)")
+    p.add_argument("--direct-steps", type=int, default=1_000_000, help="direct: pixel PPO env steps")
+    p.add_argument("--eval-seed", type=int, default=1_000_000, help="seed of the final 100-episode evaluation")
+    p.add_argument("--threads", type=int, default=2, help="torch CPU threads")
+    p.add_argument("--force", action="store_true", help="replace an existing --out")
+    p.set_defaults(func=_target("vkd_train.teacher:run"))
 
     p = sub.add_parser("evaluate", help="evaluate a policy checkpoint in the pixel env (vectorised, greedy)")
     p.add_argument("--policy", required=True)
@@ -68,7 +76,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=int, default=100)
     _seed(p)
     _json(p)
-    p.set_defaults(func=_pending("evaluate", 5))
+    p.set_defaults(func=_target("vkd_train.evaluation:run"))
 
     p = sub.add_parser("record", help="record teacher rollouts over ROS 2 into an MCAP bag")
     p.add_argument("--teacher", required=True)

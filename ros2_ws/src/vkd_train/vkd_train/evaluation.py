@@ -1,0 +1,90 @@
+"""Evaluation protocol: greedy episodes in the pixel env, episode i seeded with ``seed + i``.
+
+Episodes run in parallel slots of a :class:`vkd_env.vector.PixelBatch` with batched inference;
+each episode's dynamics depend only on its seed and the policy, so the numbers are the same for a
+seed whatever the slot count, and equal to stepping :class:`vkd_env.PixelEnv` one by one.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from typing import Callable
+
+import numpy as np
+
+from vkd_env.vector import PixelBatch
+
+ActFn = Callable[[np.ndarray], np.ndarray]
+
+
+def evaluate(act: ActFn, env: str, episodes: int = 100, seed: int = 0, n_envs: int = 16,
+             progress: bool = False, desc: str = "evaluate") -> dict:
+    """Run ``episodes`` greedy episodes; returns mean, std and every episode's return and length."""
+    if episodes < 1:
+        raise ValueError("episodes must be >= 1")
+    batch = PixelBatch(env, min(n_envs, episodes))
+    returns = np.zeros(episodes)
+    lengths = np.zeros(episodes, dtype=np.int64)
+    slot_episode = list(range(batch.n))
+    batch.reset(range(batch.n), [seed + e for e in slot_episode])
+    next_episode = batch.n
+    active = list(range(batch.n))
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=episodes, desc=desc, unit="ep", leave=False)
+    start = time.perf_counter()
+    steps = 0
+    while active:
+        actions = act(batch.obs[active])
+        _, reward, term, trunc = batch.step(active, actions)
+        steps += len(active)
+        still = []
+        for k, slot in enumerate(active):
+            e = slot_episode[slot]
+            returns[e] += reward[k]
+            lengths[e] += 1
+            if term[k] or trunc[k]:
+                if bar is not None:
+                    bar.update(1)
+                if next_episode < episodes:
+                    slot_episode[slot] = next_episode
+                    batch.reset([slot], [seed + next_episode])
+                    next_episode += 1
+                    still.append(slot)
+            else:
+                still.append(slot)
+        active = still
+    if bar is not None:
+        bar.close()
+    wall = time.perf_counter() - start
+    return {"env": env, "episodes": episodes, "seed": seed, "mean": float(returns.mean()), "std": float(returns.std()),
+            "returns": returns.tolist(), "lengths": lengths.tolist(), "steps": int(steps), "wall_s": wall,
+            "steps_per_s": steps / max(wall, 1e-9)}
+
+
+def policy_act(policy) -> ActFn:
+    return lambda obs: policy.act(obs)
+
+
+def run(args: argparse.Namespace) -> int:
+    """``vkd evaluate``."""
+    from vkd_env.envs import ENV_IDS
+    from vkd_env.errors import VkdError
+    from vkd_policy import load_policy
+
+    policy = load_policy(args.policy, expect_actions={"cartpole": 2, "acrobot": 3}[args.env])
+    if policy.metadata["env_id"] != ENV_IDS[args.env]:
+        raise VkdError(f"{args.policy} was trained on {policy.metadata['env_id']}, not {ENV_IDS[args.env]}",
+                       f"pass --env matching the checkpoint, or a checkpoint for {args.env}")
+    result = evaluate(policy_act(policy), args.env, args.episodes, args.seed, progress=not args.json)
+    result["policy"] = str(args.policy)
+    if args.json:
+        print(json.dumps(result, indent=2))
+    else:
+        print(f"{args.policy} on {ENV_IDS[args.env]}: {result['mean']:.1f} ± {result['std']:.1f} over "
+              f"{args.episodes} episodes (seeds {args.seed}..{args.seed + args.episodes - 1}), "
+              f"{result['steps_per_s']:.0f} env steps/s")
+    return 0

@@ -1,0 +1,291 @@
+"""Visual teachers: ``vkd teacher --env cartpole|acrobot --seed N --route direct|staged --out PATH``.
+
+``staged`` (the paper's Acrobot route; vkd uses it for both envs):
+
+1. **state RL**: stable-baselines3 PPO on the v1 state env with RL-Zoo-style hyperparameters;
+2. **visual bootstrap**: DAgger. A pixel student (NatureCNN with ``preprocess="invert"`` + a linear
+   policy layer) imitates the state teacher: round 0 is driven by the teacher with epsilon-random
+   actions (labels stay the teacher's), later rounds by the greedy student; every visited state is
+   labelled with the teacher's logits; the student trains on the aggregate with cross-entropy to the
+   teacher's action plus KL to its distribution (Adam). The best round (by a 20-episode check on
+   held-out seeds) is kept;
+3. **pixel-space finetuning**: PPO in the pixel env starting from the bootstrapped student, run
+   only when the bootstrap misses the target (``--finetune-steps``), kept only if it improves.
+
+``direct``: SB3 PPO with a NatureCNN CnnPolicy straight on the pixel env (4 stacked 84x84 frames).
+Hours per seed on 2 cores; it works, but the shipped teachers come from the staged route.
+
+Resumable: every finished stage/round is saved under ``<out>.work/`` (state teacher, student after
+each round, a JSON log); a rerun with the same arguments continues after the last finished step
+(DAgger data are re-collected with the saved student, not stored). The result is written with
+:func:`vkd_policy.policy.save_teacher` (frozen encoder + teacher head), atomically.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from vkd_env.envs import ENV_IDS, THRESHOLDS
+from vkd_env.errors import VkdError
+from vkd_env.vector import PixelBatch
+from vkd_policy.encoder import NatureCNN
+from vkd_policy.heads import TeacherHead
+from vkd_policy.policy import save_teacher
+from vkd_train.evaluation import evaluate
+
+STATE_IDS = {"cartpole": "CartPole-v1", "acrobot": "Acrobot-v1"}
+# RL-Zoo-style PPO settings (hyperparams/ppo.yml); Acrobot without VecNormalize so the teacher
+# labels raw states (measured here: -81.8 +- 10.4 after 2e5 steps).
+STATE_PPO = {
+    "cartpole": dict(n_envs=8, steps=100_000, kwargs=dict(n_steps=32, batch_size=256, gae_lambda=0.8, gamma=0.98,
+                                                         n_epochs=20, ent_coef=0.0, learning_rate=1e-3, clip_range=0.2)),
+    "acrobot": dict(n_envs=16, steps=200_000, kwargs=dict(n_steps=256, gae_lambda=0.94, gamma=0.99, n_epochs=4,
+                                                         ent_coef=0.0)),
+}
+# bootstrap stop: the 20-episode check must reach this before the target-size final evaluation
+CHECK_TARGET = {"cartpole": 495.0, "acrobot": -85.0}
+
+
+def tqdm_callback(total: int, desc: str):
+    """An SB3 callback showing a tqdm bar of env steps (SB3's own bar needs rich as well)."""
+    from stable_baselines3.common.callbacks import BaseCallback
+    from tqdm import tqdm
+
+    class Bar(BaseCallback):
+        def _on_training_start(self):
+            self.bar = tqdm(total=total, desc=desc, unit="step", mininterval=2.0)
+
+        def _on_step(self):
+            self.bar.n = min(self.num_timesteps, total)
+            self.bar.refresh() if self.n_calls % 64 == 0 else None
+            return True
+
+        def _on_training_end(self):
+            self.bar.n = min(self.num_timesteps, total)
+            self.bar.close()
+
+    return Bar()
+
+
+class Log:
+    """Progress lines to stdout and a JSON log next to the work files."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        path.parent.mkdir(parents=True, exist_ok=True)
+
+    def __call__(self, event: str, **fields) -> None:
+        fields = {"t": round(time.time(), 3), "event": event, **fields}
+        with open(self.path, "a") as f:
+            f.write(json.dumps(fields) + "\n")
+        shown = ", ".join(f"{k}={v}" for k, v in fields.items() if k not in ("t", "event"))
+        print(f"[teacher] {event}: {shown}", flush=True)
+
+
+def state_teacher(env: str, seed: int, work: Path, log: Log):
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.env_util import make_vec_env
+
+    path = work / "state_teacher.zip"
+    if path.is_file():
+        log("state_teacher", status="resumed", path=str(path))
+        return PPO.load(path, device="cpu")
+    cfg = STATE_PPO[env]
+    venv = make_vec_env(STATE_IDS[env], n_envs=cfg["n_envs"], seed=seed)
+    model = PPO("MlpPolicy", venv, seed=seed, device="cpu", verbose=0, **cfg["kwargs"])
+    start = time.perf_counter()
+    model.learn(cfg["steps"], callback=tqdm_callback(cfg["steps"], "state teacher (PPO)"))
+    model.save(path)
+    log("state_teacher", status="trained", env_steps=cfg["steps"], wall_s=round(time.perf_counter() - start, 1))
+    return model
+
+
+def state_logits(model, states: np.ndarray) -> np.ndarray:
+    with torch.no_grad():
+        obs = torch.as_tensor(states, dtype=torch.float32)
+        return model.policy.get_distribution(obs).distribution.logits.numpy()
+
+
+class Student(torch.nn.Module):
+    def __init__(self, n_actions: int):
+        super().__init__()
+        self.encoder = NatureCNN(preprocess="invert")
+        self.head = TeacherHead(n_actions)
+
+    def forward(self, obs):
+        return self.head(self.encoder(obs))
+
+    @torch.no_grad()
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        self.eval()
+        return self(torch.as_tensor(obs)).argmax(1).numpy()
+
+
+def collect(env: str, seed: int, steps: int, teacher, student: Student | None, eps: float, rng) -> tuple:
+    """Roll out (teacher if student is None, else the student) with eps-random actions;
+    return observations and the state teacher's logits at every visited state."""
+    batch = PixelBatch(env, 8)
+    episode = 0
+    states = batch.reset(range(8), [seed * 1_000_003 + k for k in range(8)])
+    episode = 8
+    obs_out, logit_out = [], []
+    while len(obs_out) * 8 < steps:
+        t_logits = state_logits(teacher, states)
+        obs_out.append(batch.obs.copy())
+        logit_out.append(t_logits)
+        actions = t_logits.argmax(1) if student is None else student.act(batch.obs)
+        random = rng.random(8) < eps
+        actions = np.where(random, rng.integers(batch.n_actions, size=8), actions)
+        states, _, term, trunc = batch.step(range(8), actions)
+        for i in np.flatnonzero(term | trunc):
+            states[i] = batch.reset([i], [seed * 1_000_003 + episode])[0]
+            episode += 1
+    return np.concatenate(obs_out), np.concatenate(logit_out).astype(np.float32)
+
+
+def train_student(student: Student, opt, obs: np.ndarray, logits: np.ndarray, updates: int, rng) -> float:
+    student.train()
+    teacher_p = torch.softmax(torch.as_tensor(logits), 1)
+    target = teacher_p.argmax(1)
+    total = 0.0
+    for _ in range(updates):
+        idx = rng.integers(len(obs), size=128)
+        out = student(torch.as_tensor(obs[idx]))
+        log_p = F.log_softmax(out, 1)
+        loss = F.cross_entropy(out, target[idx]) + F.kl_div(log_p, teacher_p[idx], reduction="batchmean")
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        total += loss.item()
+    return total / updates
+
+
+def bootstrap(env: str, seed: int, teacher, work: Path, log: Log, rounds: int, updates: int) -> Student:
+    n_actions = 2 if env == "cartpole" else 3
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    student = Student(n_actions)
+    opt = torch.optim.Adam(student.parameters(), lr=1e-3)
+    best, best_score = None, -np.inf
+    data_obs, data_logits = [], []
+    done_rounds = sorted(work.glob("dagger_round*.pt"))
+    start_round = 0
+    if done_rounds:
+        state = torch.load(done_rounds[-1], weights_only=True)
+        student.load_state_dict(state["student"])
+        best_score = float(state["best_score"])
+        best = Student(n_actions)
+        best.load_state_dict(state["best"])
+        start_round = int(state["round"]) + 1
+        log("bootstrap", status="resumed", round=start_round, best_check=best_score)
+        if best_score >= CHECK_TARGET[env]:
+            return best
+    for r in range(start_round, rounds):
+        t0 = time.perf_counter()
+        driver = None if r == 0 else student
+        obs, logits = collect(env, seed + 17 * r, 8000 if r == 0 else 5000, teacher, driver, 0.2 if r == 0 else 0.05, rng)
+        data_obs.append(obs)
+        data_logits.append(logits)
+        all_obs, all_logits = np.concatenate(data_obs), np.concatenate(data_logits)
+        loss = train_student(student, opt, all_obs, all_logits, updates, rng)
+        check = evaluate(student.act, env, episodes=20, seed=10_000 + 100 * seed + 20 * r)
+        if check["mean"] > best_score:
+            best_score = check["mean"]
+            best = Student(n_actions)
+            best.load_state_dict(student.state_dict())
+        torch.save({"round": r, "student": student.state_dict(), "best": best.state_dict(), "best_score": best_score},
+                   work / f"dagger_round{r:02d}.pt")
+        log("bootstrap", round=r, frames=len(all_obs), loss=round(loss, 4), check_mean=round(check["mean"], 1),
+            check_std=round(check["std"], 1), wall_s=round(time.perf_counter() - t0, 1))
+        if best_score >= CHECK_TARGET[env]:
+            break
+    return best
+
+
+def finetune(env: str, seed: int, student: Student, steps: int, log: Log) -> Student:
+    """PPO in the pixel env from the bootstrapped student (SB3, custom NatureCNN extractor)."""
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
+
+    import vkd_env
+
+    class Extractor(BaseFeaturesExtractor):
+        def __init__(self, observation_space, features_dim=512):
+            super().__init__(observation_space, features_dim)
+            self.net = NatureCNN(preprocess="invert")
+
+        def forward(self, obs):
+            return self.net(obs)
+
+    vkd_env.register()
+    venv = make_vec_env(ENV_IDS[env], n_envs=8, seed=seed)
+    model = PPO("CnnPolicy", venv, seed=seed, device="cpu", verbose=0, n_steps=128, batch_size=256, n_epochs=4,
+                learning_rate=1e-4, clip_range=0.1, ent_coef=0.0,
+                policy_kwargs=dict(features_extractor_class=Extractor, normalize_images=False, net_arch=[]))
+    model.policy.features_extractor.net.load_state_dict(student.encoder.state_dict())
+    model.policy.action_net.load_state_dict(student.head.action_net.state_dict())
+    start = time.perf_counter()
+    model.learn(steps, callback=tqdm_callback(steps, "pixel PPO"))
+    tuned = Student(student.head.action_net.out_features)
+    tuned.encoder.load_state_dict(model.policy.features_extractor.net.state_dict())
+    tuned.head.action_net.load_state_dict(model.policy.action_net.state_dict())
+    log("finetune", env_steps=steps, wall_s=round(time.perf_counter() - start, 1),
+        steps_per_s=round(steps / (time.perf_counter() - start), 1))
+    return tuned
+
+
+def direct(env: str, seed: int, steps: int, log: Log) -> Student:
+    """Online visual RL from pixels: SB3 PPO CnnPolicy (NatureCNN, 512 features)."""
+    student = Student(2 if env == "cartpole" else 3)
+    torch.manual_seed(seed)
+    return finetune(env, seed, student, steps, log)
+
+
+def run(args: argparse.Namespace) -> int:
+    out = Path(args.out)
+    if out.exists() and not args.force:
+        raise VkdError(f"{out} already exists", "choose another --out, or pass --force to replace it")
+    torch.set_num_threads(max(1, args.threads))
+    work = Path(str(out) + ".work")
+    log = Log(work / "log.jsonl")
+    t0 = time.perf_counter()
+    config = {"env": args.env, "seed": args.seed, "route": args.route, "rounds": args.rounds,
+              "updates": args.updates, "finetune_steps": args.finetune_steps, "direct_steps": args.direct_steps}
+    log("start", **config)
+    env_steps = 0
+    if args.route == "staged":
+        teacher = state_teacher(args.env, args.seed, work, log)
+        env_steps += STATE_PPO[args.env]["steps"]
+        student = bootstrap(args.env, args.seed, teacher, work, log, args.rounds, args.updates)
+        rounds_done = len(list(work.glob("dagger_round*.pt")))
+        env_steps += 8000 + 5000 * max(rounds_done - 1, 0)
+        check = evaluate(student.act, args.env, episodes=20, seed=20_000 + args.seed)
+        if check["mean"] < CHECK_TARGET[args.env] and args.finetune_steps > 0:
+            tuned = finetune(args.env, args.seed, student, args.finetune_steps, log)
+            env_steps += args.finetune_steps
+            check_t = evaluate(tuned.act, args.env, episodes=20, seed=20_000 + args.seed)
+            log("finetune_check", before=check["mean"], after=check_t["mean"])
+            if check_t["mean"] > check["mean"]:
+                student = tuned
+        else:
+            log("finetune", status="skipped", reason=f"bootstrap check {check['mean']:.1f} already >= {CHECK_TARGET[args.env]}"
+                if check["mean"] >= CHECK_TARGET[args.env] else "--finetune-steps 0")
+    else:
+        student = direct(args.env, args.seed, args.direct_steps, log)
+        env_steps += args.direct_steps
+    final = evaluate(student.act, args.env, episodes=100, seed=args.eval_seed, progress=True, desc="final evaluation")
+    wall = time.perf_counter() - t0
+    config.update(env_steps=env_steps, wall_s=round(wall, 1), eval_mean=final["mean"], eval_std=final["std"],
+                  eval_seed=args.eval_seed, threads=args.threads)
+    save_teacher(out, student.encoder, student.head, ENV_IDS[args.env], config)
+    log("done", out=str(out), eval_mean=round(final["mean"], 2), eval_std=round(final["std"], 2), env_steps=env_steps,
+        wall_s=round(wall, 1), solved=final["mean"] >= THRESHOLDS[args.env])
+    return 0

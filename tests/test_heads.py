@@ -1,0 +1,91 @@
+"""The five heads: parameter counts of Table 3, the fused simulator against PennyLane's own
+simulators (outputs and every gradient), the public API, and the all-zero amplitude rule."""
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from vkd_policy import make_head, count_parameters
+from vkd_policy.heads import make_qnode
+
+TABLE3 = {2: [32962, 9426, 4810, 4154, 56], 3: [33027, 9491, 4875, 4163, 66]}
+NAMES = ["d512", "d16", "d8", "angle", "amplitude"]
+
+
+@pytest.mark.parametrize("n_actions", [2, 3])
+def test_trainable_parameters_equal_table3(n_actions):
+    assert [count_parameters(make_head(n, n_actions)) for n in NAMES] == TABLE3[n_actions]
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_heads_map_features_to_logits(name):
+    head = make_head(name, 3)
+    assert head(torch.rand(5, 512)).shape == (5, 3)
+
+
+def _grads(head, features, coeffs):
+    head.zero_grad()
+    (head(features) * coeffs).sum().backward()
+    return {n: p.grad.detach().clone() for n, p in head.named_parameters()}
+
+
+@pytest.mark.parametrize("kind", ["angle", "amplitude"])
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_fused_equals_lightning_outputs_and_gradients_float64(kind, seed):
+    torch.manual_seed(seed)
+    fused_head = make_head(kind, 3, backend="fused").double()
+    light_head = make_head(kind, 3, backend="lightning.qubit").double()
+    light_head.load_state_dict(fused_head.state_dict())
+    features = torch.relu(torch.randn(4, 512, dtype=torch.float64)) * 3
+    coeffs = torch.randn(4, 3, dtype=torch.float64)
+    out_f, out_l = fused_head(features), light_head(features)
+    torch.testing.assert_close(out_f, out_l, atol=1e-5, rtol=0)
+    g_f, g_l = _grads(fused_head, features, coeffs), _grads(light_head, features, coeffs)
+    assert set(g_f) == {n for n, _ in fused_head.named_parameters()}  # every trainable parameter
+    for name in g_f:
+        assert g_f[name].abs().sum() > 0, name
+        torch.testing.assert_close(g_f[name], g_l[name], atol=1e-5, rtol=0, msg=name)
+
+
+@pytest.mark.parametrize("kind", ["angle", "amplitude"])
+def test_fused_equals_default_qubit_backprop_on_a_batch(kind):
+    torch.manual_seed(7)
+    head = make_head(kind, 2).double()
+    inputs = head.circuit_inputs(torch.rand(16, 512, dtype=torch.float64))
+    qnode = make_qnode(kind, head.n_qubits, "default.qubit")
+    reference = torch.stack(list(qnode(inputs, head.weights)), dim=-1)
+    torch.testing.assert_close(head.expectations(inputs), reference, atol=1e-10, rtol=0)
+
+
+def test_public_api_of_the_vqc_heads():
+    angle = make_head("angle", 2)
+    assert angle.weights.shape == (2, 8, 2) and angle.readout.in_features == 8
+    phi = torch.rand(3, 512)
+    theta = angle.circuit_inputs(phi)
+    assert theta.shape == (3, 8) and theta.abs().max() < math.pi
+    out = angle.qnode(theta[0].double(), angle.weights.double())
+    assert len(out) == 8
+    amp = make_head("amplitude", 3)
+    assert amp.weights.shape == (2, 9, 2) and amp.readout.in_features == 9
+    psi = amp.circuit_inputs(phi)
+    torch.testing.assert_close(psi.norm(dim=1), torch.ones(3))
+
+
+def test_all_zero_features_into_the_amplitude_head_give_the_uniform_state_not_nan():
+    amp = make_head("amplitude", 2)
+    zero = torch.zeros(2, 512)
+    psi = amp.circuit_inputs(zero)
+    torch.testing.assert_close(psi, torch.full((2, 512), 1 / math.sqrt(512)))
+    logits = amp(zero)
+    assert torch.isfinite(logits).all()
+    (logits.sum()).backward()
+    assert all(torch.isfinite(p.grad).all() for p in amp.parameters())
+
+
+def test_unknown_head_or_backend_is_refused():
+    with pytest.raises(ValueError, match="unknown head"):
+        make_head("d4", 2)
+    with pytest.raises(ValueError, match="backend"):
+        make_head("angle", 2, backend="qiskit")

@@ -1,20 +1,27 @@
 """``fused``: vkd's own batched, differentiable torch simulation of the heads' circuits.
 
-The circuit (one definition, :func:`vkd_policy.circuits.circuit`):
-embedding (angle: RY(theta_q) on every qubit; amplitude: the normalised 2^n vector), then
-2 layers of [RY(w[l,q,0]) then RZ(w[l,q,1]) on every qubit, CNOT(q, q+1 mod n) for q = 0..n-1],
-then <Z_q> on every qubit. Wire 0 is the most significant bit of a basis index (PennyLane's order).
+The circuit (one definition, :func:`vkd_policy.heads.circuit`): embedding (angle: RY(theta_q) on
+every qubit; amplitude: the normalised real 2^n vector), then 2 layers of [RY(w[l,q,0]) then
+RZ(w[l,q,1]) on every qubit, then CNOT(q, q+1 mod n) for q = 0..n-1], then <Z_q> on every qubit.
+Wire 0 is the most significant bit of a basis index (PennyLane's order).
 
-How it is fast:
+The variational block is compiled once per call (per optimiser step) from the weights into a few
+small factors, then applied to the whole batch; identities of this circuit make most of it real:
 
-* the state of the whole batch is one tensor [B, 2^n]; each single-qubit gate is a 2x2 contraction
-  on one axis, each layer's CNOT ring is one fixed permutation of basis indices (an index gather);
-* the angle embedding and the first layer's rotations act on a product state, so they are applied
-  to each qubit's 2-vector before the product is formed;
-* <Z_q> is |psi|^2 times a fixed [2^n, n] sign matrix.
+* a layer's RY gates form one real Kronecker product K = K_hi (x) K_lo over the high and low half of
+  the wires, applied to the batch viewed as [B, 2^h, 2^l] as two small matrix products
+  (K_hi @ psi @ K_lo^T) instead of 2^n x 2^n work;
+* a layer's RZ gates form one diagonal phase e^{i phi(k)}, phi = -1/2 sum_q w_q z_q(k);
+* the CNOT ring is a permutation of basis indices (a gather); the last one is folded into the
+  signs of the <Z> read-out (|P psi|^2 = P |psi|^2);
+* the second layer's RZ phase sits between the last RY and the final permutation + |.|^2, so it
+  cancels: <Z_q> does not depend on w[1, :, 1] (PennyLane agrees: those gradients are exactly 0);
+* angle embedding: RY(theta) then RY(a) on |0> is RY(theta + a) on |0>, so the first layer's RY
+  joins the embedding and the first state is a real product state.
 
-Everything is plain torch autograd, so outputs and gradients equal PennyLane's to float precision
-(tests compare with ``lightning.qubit`` in float64).
+So the only complex step is one elementwise phase; the rest is real batched matrix products.
+Everything is torch autograd: outputs and gradients equal PennyLane's to float precision (tests
+compare with ``lightning.qubit`` in float64 and ``default.qubit``).
 """
 from __future__ import annotations
 
@@ -26,78 +33,111 @@ LAYERS = 2
 
 
 @lru_cache(maxsize=None)
-def ring_permutation(n: int) -> torch.Tensor:
-    """Index array p with (ring psi)[k] = psi[p[k]] for CNOT(0,1), CNOT(1,2), ..., CNOT(n-1,0)."""
+def _ring(n: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """(perm, image) of the CNOT ring CNOT(0,1), ..., CNOT(n-1,0) on basis labels:
+    |k> -> |image[k]>, and (ring psi)[j] = psi[perm[j]]."""
     idx = torch.arange(2 ** n)
-    bits = [(idx >> (n - 1 - q)) & 1 for q in range(n)]  # bit of wire q (wire 0 = MSB)
-    # apply the CNOTs to basis labels in circuit order: |k> -> |f(k)>, so psi'[f(k)] = psi[k]
+    bits = [(idx >> (n - 1 - q)) & 1 for q in range(n)]
     for q in range(n):
-        c, t = q, (q + 1) % n
-        bits[t] = bits[t] ^ bits[c]
+        bits[(q + 1) % n] = bits[(q + 1) % n] ^ bits[q]
     image = sum(b << (n - 1 - q) for q, b in enumerate(bits))
     perm = torch.empty_like(idx)
     perm[image] = idx
-    return perm
+    return perm, image
+
+
+def ring_permutation(n: int) -> torch.Tensor:
+    return _ring(n)[0]
 
 
 @lru_cache(maxsize=None)
-def z_signs(n: int, dtype: torch.dtype) -> torch.Tensor:
+def z_signs(n: int) -> torch.Tensor:
+    """[2^n, n] float64: z_q(k) = +1 if wire q of basis state k is 0, else -1."""
     idx = torch.arange(2 ** n)
-    return torch.stack([1 - 2 * ((idx >> (n - 1 - q)) & 1) for q in range(n)], dim=1).to(dtype)
+    return torch.stack([1 - 2 * ((idx >> (n - 1 - q)) & 1) for q in range(n)], dim=1).double()
 
 
-def rot(weights_lq: torch.Tensor, cdtype: torch.dtype) -> torch.Tensor:
-    """RZ(b) @ RY(a) for every (a, b) pair in [..., 2] -> complex [..., 2, 2]."""
-    a, b = weights_lq[..., 0], weights_lq[..., 1]
-    ca, sa = torch.cos(a / 2), torch.sin(a / 2)
-    ez = torch.polar(torch.ones_like(b), -b / 2)  # e^{-ib/2}
-    ezc = ez.conj()
-    row0 = torch.stack([ez * ca, -ez * sa], dim=-1)
-    row1 = torch.stack([ezc * sa, ezc * ca], dim=-1)
-    return torch.stack([row0, row1], dim=-2).to(cdtype)
+@lru_cache(maxsize=None)
+def _readout_signs(n: int) -> torch.Tensor:
+    """Signs with the final CNOT ring folded in: <Z_q> = sum_k |psi_k|^2 z_q(image[k])."""
+    return z_signs(n)[_ring(n)[1]]
 
 
-def _apply_1q(psi: torch.Tensor, gate: torch.Tensor, q: int, n: int) -> torch.Tensor:
-    B = psi.shape[0]
-    view = psi.reshape(B, 2 ** q, 2, 2 ** (n - q - 1))
-    return torch.einsum("ij,bljr->blir", gate, view).reshape(B, 2 ** n)
+_CONSTANTS: dict = {}
 
 
-def _variational(psi: torch.Tensor, weights: torch.Tensor, n: int, start_layer: int) -> torch.Tensor:
-    perm = ring_permutation(n).to(psi.device)
-    for layer in range(start_layer, LAYERS):
-        gates = rot(weights[layer], psi.dtype)
-        for q in range(n):
-            psi = _apply_1q(psi, gates[q], q, n)
-        psi = psi.index_select(1, perm)
-    return psi
+def _cached(t: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+    """A constant table in ``like``'s dtype and device, converted once."""
+    key = (id(t), like.dtype, like.device)
+    if key not in _CONSTANTS:
+        _CONSTANTS[key] = (t, t.to(dtype=like.dtype, device=like.device))  # keep t alive with its id
+    return _CONSTANTS[key][1]
 
 
-def _expect_z(psi: torch.Tensor, n: int) -> torch.Tensor:
-    probs = psi.real ** 2 + psi.imag ** 2
-    return probs @ z_signs(n, probs.dtype).to(probs.device)
+@lru_cache(maxsize=None)
+def _bits(m: int) -> torch.Tensor:
+    """[m, 2^m] long: bit of wire q (first wire most significant) in each index."""
+    idx = torch.arange(2 ** m)
+    return torch.stack([(idx >> (m - 1 - q)) & 1 for q in range(m)])
 
 
-def complex_of(dtype: torch.dtype) -> torch.dtype:
-    return torch.complex128 if dtype == torch.float64 else torch.complex64
+def _product(v: torch.Tensor) -> torch.Tensor:
+    """Kronecker product over axis -2 of 2-vectors v [..., m, 2] -> [..., 2^m] (one gather, one prod)."""
+    m = v.shape[-2]
+    bits = _bits(m).to(v.device)
+    picked = torch.gather(v, -1, bits.expand(*v.shape[:-2], m, 2 ** m))
+    return picked.prod(dim=-2)
+
+
+def _kron_ry(angles: torch.Tensor) -> torch.Tensor:
+    """Kronecker product of RY(angles[q]) over the given wires (first wire most significant):
+    K[i, j] = prod_q RY_q[bit_q(i), bit_q(j)], one gather and one product."""
+    m = angles.shape[0]
+    c, s = torch.cos(angles / 2), torch.sin(angles / 2)
+    flat = torch.stack([c, -s, s, c], dim=-1)  # RY entries (00, 01, 10, 11) per wire: [m, 4]
+    bits = _bits(m).to(angles.device)
+    pair = (2 * bits[:, :, None] + bits[:, None, :]).reshape(m, -1)  # [m, 4^m] entry index per wire
+    return torch.gather(flat, 1, pair).prod(dim=0).reshape(2 ** m, 2 ** m)
+
+
+def _apply_ry_layer(x: torch.Tensor, angles: torch.Tensor, n: int) -> torch.Tensor:
+    """RY(angles[q]) on every wire of real states x [M, 2^n], as K_hi @ X @ K_lo^T."""
+    h = n // 2 + n % 2
+    k_hi, k_lo = _kron_ry(angles[:h]), _kron_ry(angles[h:])
+    view = x.reshape(-1, 2 ** h, 2 ** (n - h))
+    return torch.matmul(torch.matmul(k_hi, view), k_lo.transpose(0, 1)).reshape(x.shape)
+
+
+def _phase(x: torch.Tensor, rz: torch.Tensor, n: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The RZ layer on real states: e^{i phi} x with phi = -1/2 * z_signs @ rz -> (re, im)."""
+    phi = -0.5 * (_cached(z_signs(n), x) @ rz)
+    return x * torch.cos(phi), x * torch.sin(phi)
+
+
+def _tail(re: torch.Tensor, im: torch.Tensor, weights: torch.Tensor, n: int) -> torch.Tensor:
+    """CNOT ring, second layer's RY (its RZ cancels), final ring folded into the read-out."""
+    perm = _ring(n)[0].to(re.device)
+    both = torch.cat([re, im], dim=0).index_select(1, perm)
+    both = _apply_ry_layer(both, weights[1, :, 0], n)
+    re, im = both.chunk(2, dim=0)
+    probs = re * re + im * im
+    return probs @ _cached(_readout_signs(n), probs)
 
 
 def angle_circuit(angles: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
     """<Z_q> of the angle circuit for angles [B, n] and weights [2, n, 2] -> [B, n]."""
     B, n = angles.shape
-    cdtype = complex_of(angles.dtype)
-    # |0> -RY(theta)-> [cos, sin]; then layer 0's RZ.RY acts on each qubit before the product
-    v = torch.stack([torch.cos(angles / 2), torch.sin(angles / 2)], dim=-1).to(cdtype)  # [B, n, 2]
-    v = torch.einsum("qij,bqj->bqi", rot(weights[0], cdtype), v)
-    psi = v[:, 0]
-    for q in range(1, n):
-        psi = (psi[:, :, None] * v[:, q, None, :]).reshape(B, -1)
-    psi = psi.index_select(1, ring_permutation(n).to(psi.device))
-    return _expect_z(_variational(psi, weights, n, start_layer=1), n)
+    half = (angles + weights[0, :, 0]) / 2  # RY(a) RY(theta) |0> = RY(theta + a) |0>
+    v = torch.stack([torch.cos(half), torch.sin(half)], dim=-1)  # [B, n, 2] real product state
+    h = n // 2
+    x = (_product(v[:, :h])[:, :, None] * _product(v[:, h:])[:, None, :]).reshape(B, -1)
+    re, im = _phase(x, weights[0, :, 1], n)
+    return _tail(re, im, weights, n)
 
 
 def amplitude_circuit(state: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
     """<Z_q> of the amplitude circuit for normalised real states [B, 2^n] -> [B, n]."""
-    n = int(round(torch.log2(torch.tensor(float(state.shape[1]))).item()))
-    psi = state.to(complex_of(state.dtype))
-    return _expect_z(_variational(psi, weights, n, start_layer=0), n)
+    n = state.shape[1].bit_length() - 1
+    x = _apply_ry_layer(state, weights[0, :, 0], n)
+    re, im = _phase(x, weights[0, :, 1], n)
+    return _tail(re, im, weights, n)

@@ -127,8 +127,12 @@ def build_parser() -> argparse.ArgumentParser:
     _seed(q)
     _json(q)
     q.set_defaults(func=_target("vkd_train.bench_render:run"))
-    for name, issue, text in (("heads", 4, "each head and backend: training step and inference latency"),
-                              ("dataset", 6, "bag reading: fast CDR path vs rosbags AnyReader"),
+    q = bench.add_parser("heads", help="each head and backend: training step and inference latency")
+    q.add_argument("--quick", action="store_true", help="tiny PennyLane batches (a smoke run, not a measurement)")
+    _seed(q)
+    _json(q)
+    q.set_defaults(func=_target("vkd_train.bench_heads:run"))
+    for name, issue, text in (("dataset", 6, "bag reading: fast CDR path vs rosbags AnyReader"),
                               ("loop", 8, "lockstep steps/s and latency over ROS vs in-process")):
         q = bench.add_parser(name, help=text)
         _seed(q)

@@ -1,0 +1,101 @@
+"""``vkd bench heads``: every head on every backend, side by side in one run.
+
+Per head and backend: the time of one training step's forward + backward on a batch of 256
+(the KD loss against random teacher logits) and the inference latency at batch 1. PennyLane's
+simulators are slow on the big circuits, so they run a smaller batch where noted and the
+comparison is per sample (``batch`` says what ran). Ratios: fused against lightning.qubit per
+training sample (targets: >= 300x angle, >= 1000x amplitude) and the fused VQC training step
+against Classical D8's (target: within 3x).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+
+import torch
+import torch.nn.functional as F
+
+from vkd_policy.heads import make_head
+
+BATCH = 256
+# batch sizes the PennyLane backends run (time per sample is what is compared)
+SLOW_BATCH = {("angle", "lightning.qubit"): 64, ("amplitude", "lightning.qubit"): 8,
+              ("angle", "default.qubit"): 256, ("amplitude", "default.qubit"): 32}
+TARGETS = {"angle": 300.0, "amplitude": 1000.0}
+
+
+def _time(fn, repeats: int) -> float:
+    fn()  # warm-up
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
+def measure_one(name: str, backend: str, n_actions: int, seed: int, quick: bool) -> dict:
+    torch.manual_seed(seed)
+    head = make_head(name, n_actions, backend=backend if name in ("angle", "amplitude") else "fused")
+    batch = SLOW_BATCH.get((name, backend), BATCH)
+    if quick:
+        batch = min(batch, 8) if backend != "fused" else batch
+    slow = backend != "fused"
+    features = torch.relu(torch.randn(batch, 512))
+    teacher = torch.randn(batch, n_actions)
+
+    def train_step():
+        head.zero_grad()
+        loss = F.kl_div(F.log_softmax(head(features), 1), F.softmax(teacher, 1), reduction="batchmean")
+        loss.backward()
+
+    one = features[:1]
+
+    def infer():
+        with torch.no_grad():
+            head(one)
+
+    step = _time(train_step, 1 if slow else 20)
+    latency = _time(infer, 3 if slow else 200)
+    return {"head": name, "backend": backend, "batch": batch, "train_step_s": step,
+            "train_per_sample_s": step / batch, "train_step_256_s": step / batch * BATCH, "infer_batch1_ms": 1000 * latency}
+
+
+def measure(seed: int = 0, quick: bool = False, n_actions: int = 2) -> dict:
+    torch.set_num_threads(2)
+    rows = []
+    for name in ("d512", "d16", "d8"):
+        rows.append(measure_one(name, "torch", n_actions, seed, quick))
+    for name in ("angle", "amplitude"):
+        for backend in ("fused", "default.qubit", "lightning.qubit"):
+            rows.append(measure_one(name, backend, n_actions, seed, quick))
+    by = {(r["head"], r["backend"]): r for r in rows}
+    d8 = by[("d8", "torch")]["train_step_256_s"]
+    ratios = {}
+    for name in ("angle", "amplitude"):
+        fused = by[(name, "fused")]
+        ratios[f"{name}_fused_vs_lightning"] = by[(name, "lightning.qubit")]["train_per_sample_s"] / fused["train_per_sample_s"]
+        ratios[f"{name}_fused_vs_default_qubit"] = by[(name, "default.qubit")]["train_per_sample_s"] / fused["train_per_sample_s"]
+        ratios[f"{name}_fused_step_over_d8_step"] = fused["train_step_256_s"] / d8
+    return {"rows": rows, "ratios": ratios, "threads": torch.get_num_threads()}
+
+
+def run(args: argparse.Namespace) -> int:
+    result = measure(args.seed, args.quick)
+    if args.json:
+        print(json.dumps(result, indent=2))
+        return 0
+    print(f"{'head':10s} {'backend':16s} {'batch':>5s} {'train step (256)':>17s} {'per sample':>11s} {'infer b=1':>10s}")
+    for r in result["rows"]:
+        print(f"{r['head']:10s} {r['backend']:16s} {r['batch']:5d} {r['train_step_256_s'] * 1000:15.2f}ms "
+              f"{r['train_per_sample_s'] * 1e6:9.1f}us {r['infer_batch1_ms']:8.3f}ms")
+    q = result["ratios"]
+    for name in ("angle", "amplitude"):
+        speed = q[f"{name}_fused_vs_lightning"]
+        within = q[f"{name}_fused_step_over_d8_step"]
+        print(f"{name}: fused is {speed:,.0f}x lightning.qubit per training sample (target >= {TARGETS[name]:.0f}x: "
+              f"{'met' if speed >= TARGETS[name] else 'NOT met'}), {q[f'{name}_fused_vs_default_qubit']:,.0f}x default.qubit; "
+              f"fused step = {within:.2f}x the Classical D8 step (target <= 3x: {'met' if within <= 3 else 'NOT met'})")
+    return 0

@@ -20,6 +20,7 @@ setup(
     entry_points={
         "console_scripts": [
             "vkd = vkd_train.cli:main",
+            "recorder = vkd_train.recorder_node:main",
         ],
     },
 )

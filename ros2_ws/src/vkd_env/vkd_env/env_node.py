@@ -11,6 +11,10 @@ Topic contract (README "Topic contract" has the table):
 * ``/vkd/action`` (``sensor_msgs/Joy``, subscribed): ``buttons[0]`` is the action,
   ``axes`` may carry the logits; ``header.stamp`` must equal the observation's stamp.
   Reliable, volatile, depth 10.
+* ``/vkd/transition`` (``sensor_msgs/JointState``, published): what one step's action led to,
+  stamped with that step's (the answered observation's) stamp: ``name`` = [reward, terminated,
+  truncated, episode, t], ``position`` = their values (t counts from 0 within the episode).
+  Reliable, depth 100.
 * ``/vkd/episode`` (``diagnostic_msgs/DiagnosticArray``, published): one status per
   finished episode with keys return, length, terminated, truncated, seed, episode;
   stamped with the episode's last step. Reliable, depth 100.
@@ -36,12 +40,14 @@ from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescri
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-from sensor_msgs.msg import Image, Joy
+from sensor_msgs.msg import Image, JointState, Joy
 from std_srvs.srv import Trigger
 
 from vkd_env.envs import ENV_IDS, MAX_STEPS, PixelEnv
 
 OBS_TOPIC, ACTION_TOPIC, EPISODE_TOPIC, RESET_SERVICE = "/vkd/observation", "/vkd/action", "/vkd/episode", "/vkd/reset"
+TRANSITION_TOPIC = "/vkd/transition"
+TRANSITION_FIELDS = ["reward", "terminated", "truncated", "episode", "t"]
 OBS_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST,
                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
 ACTION_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
@@ -103,6 +109,7 @@ class EnvNode(Node):
 
         self.obs_pub = self.create_publisher(Image, OBS_TOPIC, OBS_QOS)
         self.episode_pub = self.create_publisher(DiagnosticArray, EPISODE_TOPIC, EPISODE_QOS)
+        self.transition_pub = self.create_publisher(JointState, TRANSITION_TOPIC, EPISODE_QOS)
         self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self.create_subscription(Joy, ACTION_TOPIC, self._on_action, ACTION_QOS)
         self.create_service(Trigger, RESET_SERVICE, self._on_reset)
@@ -145,10 +152,14 @@ class EnvNode(Node):
         self.wait_s += time.monotonic() - self.published_at
         step_stamp = self.pending
         obs, reward, terminated, truncated, _ = self.env.step(action)
+        truncated = truncated or self.t + 1 >= MAX_STEPS
+        tr = JointState(name=TRANSITION_FIELDS,
+                        position=[float(reward), float(terminated), float(truncated), float(self.episode), float(self.t)])
+        tr.header.stamp = ns_to_stamp(step_stamp)
+        self.transition_pub.publish(tr)
         self.t += 1
         self.ep_return += reward
         self.counts["steps"] += 1
-        truncated = truncated or self.t >= MAX_STEPS
         if terminated or truncated:
             self._finish_episode(step_stamp, terminated, truncated, aborted=False)
         else:

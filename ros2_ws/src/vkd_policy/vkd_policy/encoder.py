@@ -5,9 +5,12 @@ The module has NatureCNN's layers and state-dict keys (``cnn.0``, ``cnn.2``, ``c
 Input preprocessing is one of (stored in checkpoints as ``preprocess``):
 
 * ``"scale"``: obs / 255 (SB3's own ``preprocess_obs`` for image spaces);
-* ``"invert"``: 1 - obs / 255, so the white background is 0 and only the drawn shapes
-  excite the first layer; still in [0, 1]. vkd's staged teachers use it: it made DAgger
-  on CartPole converge in two rounds instead of stalling (FIELD_NOTES).
+* ``"invert"``: x = 1 - obs / 255, so the white background is 0 and only the drawn shapes
+  excite the first layer; still in [0, 1]. It made DAgger on CartPole converge in two rounds
+  instead of stalling (FIELD_NOTES);
+* ``"invert_diff"``: the inverted newest frame followed by the scaled successive differences,
+  ``[x3, 4(x3 - x2), 4(x2 - x1), 4(x1 - x0)]`` (x0 oldest): motion made explicit, which sped
+  up DAgger by about a round (FIELD_NOTES). vkd's staged teachers use it.
 """
 from __future__ import annotations
 
@@ -17,7 +20,8 @@ import torch
 from torch import nn
 
 FEATURES = 512
-PREPROCESS = ("scale", "invert")
+PREPROCESS = ("scale", "invert", "invert_diff")
+DIFF_GAIN = 4.0
 
 
 class NatureCNN(nn.Module):
@@ -36,7 +40,12 @@ class NatureCNN(nn.Module):
 
     def scale(self, obs: torch.Tensor) -> torch.Tensor:
         x = obs.float() / 255.0
-        return 1.0 - x if self.preprocess == "invert" else x
+        if self.preprocess == "scale":
+            return x
+        x = 1.0 - x
+        if self.preprocess == "invert":
+            return x
+        return torch.cat([x[:, 3:], DIFF_GAIN * (x[:, 1:] - x[:, :-1]).flip(1)], dim=1)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         """uint8 (or float in [0, 255]) [B, 4, 84, 84] -> float [B, 512]."""

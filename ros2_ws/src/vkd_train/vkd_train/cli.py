@@ -61,7 +61,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="checkpoint path to write (.pt); work files go to OUT.work/")
     _seed(p)
     p.add_argument("--rounds", type=int, default=6, help="staged: at most this many DAgger rounds (default 6)")
-    p.add_argument("--updates", type=int, default=600, help="staged: Adam updates (batch 128) per DAgger round")
+    p.add_argument("--updates", type=int, default=1000, help="staged: Adam updates (batch 128) per DAgger round")
     p.add_argument("--finetune-steps", type=int, default=20_000,
                    help="staged: pixel PPO steps, run only if the bootstrap misses its target (0 = never)")
     p.add_argument("--direct-steps", type=int, default=1_000_000, help="direct: pixel PPO env steps")
@@ -84,7 +84,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=int, default=10)
     p.add_argument("--out", required=True, help="bag directory to create (never overwritten)")
     _seed(p)
-    p.set_defaults(func=_pending("record", 6))
+    p.add_argument("--domain-id", type=int, default=None,
+                   help="ROS_DOMAIN_ID for the recording's nodes (default: a private one derived from the pid)")
+    p.set_defaults(func=_target("vkd_train.record:run"))
 
     p = sub.add_parser("bag", help="inspect, replay or repair recorded bags")
     bag = p.add_subparsers(dest="bag_command", metavar="BAG_COMMAND", required=True)
@@ -95,7 +97,7 @@ def build_parser() -> argparse.ArgumentParser:
         q.add_argument("path")
         if name == "info":
             _json(q)
-        q.set_defaults(func=_pending(f"bag {name}", 6))
+        q.set_defaults(func=_target(f"vkd_train.bag_tools:{name}") if name != "play" else _pending("bag play", 6))
 
     p = sub.add_parser("agreement", help="action agreement and KL of a student against a recorded teacher")
     p.add_argument("--bag", required=True)
@@ -159,6 +161,8 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"vkd {args.command}: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # `vkd bag info BAG | head`
+        return 0
 
 
 if __name__ == "__main__":

@@ -3,7 +3,7 @@
 ``staged`` (the paper's Acrobot route; vkd uses it for both envs):
 
 1. **state RL**: stable-baselines3 PPO on the v1 state env with RL-Zoo-style hyperparameters;
-2. **visual bootstrap**: DAgger. A pixel student (NatureCNN with ``preprocess="invert"`` + a linear
+2. **visual bootstrap**: DAgger. A pixel student (NatureCNN with ``preprocess="invert_diff"`` + a linear
    policy layer) imitates the state teacher: round 0 is driven by the teacher with epsilon-random
    actions (labels stay the teacher's), later rounds by the greedy student; every visited state is
    labelled with the teacher's logits; the student trains on the aggregate with cross-entropy to the
@@ -40,6 +40,7 @@ from vkd_policy.heads import TeacherHead
 from vkd_policy.policy import save_teacher
 from vkd_train.evaluation import evaluate
 
+PREPROCESS = "invert_diff"  # see vkd_policy.encoder
 STATE_IDS = {"cartpole": "CartPole-v1", "acrobot": "Acrobot-v1"}
 # RL-Zoo-style PPO settings (hyperparams/ppo.yml); Acrobot without VecNormalize so the teacher
 # labels raw states (measured here: -81.8 +- 10.4 after 2e5 steps).
@@ -116,7 +117,7 @@ def state_logits(model, states: np.ndarray) -> np.ndarray:
 class Student(torch.nn.Module):
     def __init__(self, n_actions: int):
         super().__init__()
-        self.encoder = NatureCNN(preprocess="invert")
+        self.encoder = NatureCNN(preprocess=PREPROCESS)
         self.head = TeacherHead(n_actions)
 
     def forward(self, obs):
@@ -173,6 +174,7 @@ def bootstrap(env: str, seed: int, teacher, work: Path, log: Log, rounds: int, u
     rng = np.random.default_rng(seed)
     student = Student(n_actions)
     opt = torch.optim.Adam(student.parameters(), lr=1e-3)
+    # later rounds refine on a growing aggregate: a smaller step keeps round 1's skill
     best, best_score = None, -np.inf
     data_obs, data_logits = [], []
     done_rounds = sorted(work.glob("dagger_round*.pt"))
@@ -194,6 +196,8 @@ def bootstrap(env: str, seed: int, teacher, work: Path, log: Log, rounds: int, u
         data_obs.append(obs)
         data_logits.append(logits)
         all_obs, all_logits = np.concatenate(data_obs), np.concatenate(data_logits)
+        for group in opt.param_groups:
+            group["lr"] = 1e-3 if r == 0 else 5e-4
         loss = train_student(student, opt, all_obs, all_logits, updates, rng)
         check = evaluate(student.act, env, episodes=20, seed=10_000 + 100 * seed + 20 * r)
         if check["mean"] > best_score:
@@ -220,7 +224,7 @@ def finetune(env: str, seed: int, student: Student, steps: int, log: Log) -> Stu
     class Extractor(BaseFeaturesExtractor):
         def __init__(self, observation_space, features_dim=512):
             super().__init__(observation_space, features_dim)
-            self.net = NatureCNN(preprocess="invert")
+            self.net = NatureCNN(preprocess=PREPROCESS)
 
         def forward(self, obs):
             return self.net(obs)
@@ -259,6 +263,13 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     config = {"env": args.env, "seed": args.seed, "route": args.route, "rounds": args.rounds,
               "updates": args.updates, "finetune_steps": args.finetune_steps, "direct_steps": args.direct_steps}
+    config["preprocess"] = PREPROCESS
+    saved = work / "config.json"
+    if saved.is_file() and json.loads(saved.read_text()) != config:
+        raise VkdError(f"{work} holds a run with another configuration ({saved.read_text().strip()})",
+                       f"rerun with the same arguments to resume, or remove {work} to start over")
+    work.mkdir(parents=True, exist_ok=True)
+    saved.write_text(json.dumps(config))
     log("start", **config)
     env_steps = 0
     if args.route == "staged":

@@ -1,0 +1,65 @@
+"""``vkd bag info`` and ``vkd bag repair``."""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from vkd_env.errors import VkdError
+
+
+def describe(path: str | Path) -> dict:
+    """Episodes, steps, returns, teacher, provenance and topics of a KD bag."""
+    from vkd_train.dataset import _episodes, read_bag
+
+    path = Path(path)
+    meta_file = path / "metadata.yaml"
+    if not meta_file.is_file():
+        raise VkdError(f"{path} has no metadata.yaml", f"not a bag, or a killed recording: try `vkd bag repair {path}`")
+    meta = yaml.safe_load(meta_file.read_text())["rosbag2_bagfile_information"]
+    bag = read_bag(path)
+    eps = _episodes(bag)
+    returns = [float(bag.transitions[rows, 0].sum()) for rows in eps]
+    prov = meta.get("custom_data") or {}
+    return {"path": str(path), "steps": int(len(bag.stamps)), "episodes": len(eps),
+            "returns": returns, "return_mean": float(np.mean(returns)) if returns else None,
+            "return_std": float(np.std(returns)) if returns else None,
+            "teacher": prov.get("teacher"), "teacher_sha256": prov.get("teacher_sha256"), "env_id": prov.get("env_id"),
+            "provenance": prov, "duration_s": meta["duration"]["nanoseconds"] / 1e9, "version": meta["version"],
+            "storage": meta["storage_identifier"],
+            "topics": {t["topic_metadata"]["name"]: {"type": t["topic_metadata"]["type"], "count": t["message_count"]}
+                       for t in meta["topics_with_message_count"]}}
+
+
+def info(args: argparse.Namespace) -> int:
+    d = describe(args.path)
+    if args.json:
+        print(json.dumps(d, indent=2))
+        return 0
+    print(f"bag        {d['path']} (rosbag2 v{d['version']}, {d['storage']})")
+    print(f"env        {d['env_id']}")
+    print(f"teacher    {d['teacher']} (sha256 {str(d['teacher_sha256'])[:16]}...)")
+    print(f"episodes   {d['episodes']}, steps {d['steps']}, return {d['return_mean']:.1f} ± {d['return_std']:.1f}")
+    print("topics:")
+    for name, t in d["topics"].items():
+        print(f"  {name:20s} {t['type']:40s} {t['count']}")
+    print("provenance:")
+    for k, v in d["provenance"].items():
+        print(f"  {k:14s} {v}")
+    return 0
+
+
+def repair(args: argparse.Namespace) -> int:
+    from vkd_train.bag_repair import repair as do_repair
+
+    result = do_repair(args.path)
+    if result["was_complete"]:
+        print(f"{args.path} was complete; nothing to repair")
+    else:
+        msgs = ", ".join(f"{k} {v}" for k, v in sorted(result["messages"].items()))
+        print(f"repaired {args.path}: kept {result['chunks']} chunks ({msgs}); dropped {result['bytes_dropped']} "
+              "bytes of an unfinished block")
+    return 0

@@ -1,0 +1,160 @@
+"""Writes KD bags: rosbag2 directories (metadata.yaml version 9) with one MCAP file.
+
+Steps are written in blocks: the small parts of a block (features, actions, transitions, episode
+results) go into chunks of their own, then the block's images. Each block is flushed to the OS,
+so a killed recorder loses at most the block in progress, and a reader of the feature-level topics
+decompresses only the small chunks (the image chunks are skipped through the chunk index).
+
+``close()`` finishes the MCAP (summary, statistics, chunk and message indexes), stores the rosbag2
+metadata as an MCAP metadata record ``rosbag2`` and writes ``metadata.yaml``. An existing path is
+never overwritten.
+"""
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import yaml
+
+from vkd_env.errors import VkdError
+from vkd_train import bag_format as bf
+
+MCAP_LIBRARY = "vkd-0.1.0 (mcap python)"
+
+
+def bag_file_name(path: Path) -> str:
+    return f"{path.name}_0.mcap"
+
+
+def rosbag2_metadata(path: Path, counts: dict[str, int], start: int, end: int, custom_data: dict | None) -> dict:
+    """The rosbag2 Jazzy (version 9) metadata of a one-file MCAP bag."""
+    duration = max(0, end - start) if counts and sum(counts.values()) else 0
+    total = sum(counts.values())
+    return {"rosbag2_bagfile_information": {
+        "version": 9,
+        "storage_identifier": "mcap",
+        "duration": {"nanoseconds": duration},
+        "starting_time": {"nanoseconds_since_epoch": start if total else 0},
+        "message_count": total,
+        "topics_with_message_count": [
+            {"topic_metadata": {"name": topic, "type": bf.TYPES[topic], "serialization_format": "cdr",
+                                "offered_qos_profiles": bf.QOS, "type_description_hash": bf.type_hash(bf.TYPES[topic])},
+             "message_count": counts.get(topic, 0)}
+            for topic in bf.TYPES],
+        "compression_format": "",
+        "compression_mode": "",
+        "relative_file_paths": [bag_file_name(path)],
+        "files": [{"path": bag_file_name(path), "starting_time": {"nanoseconds_since_epoch": start if total else 0},
+                   "duration": {"nanoseconds": duration}, "message_count": total}],
+        "custom_data": {k: str(v) for k, v in (custom_data or {}).items()},
+        "ros_distro": "jazzy",
+    }}
+
+
+def write_metadata_yaml(path: Path, metadata: dict) -> None:
+    tmp = path / "metadata.yaml.tmp"
+    tmp.write_text(yaml.safe_dump(metadata, sort_keys=False))
+    os.replace(tmp, path / "metadata.yaml")
+
+
+def flat_provenance(provenance: dict) -> dict[str, str]:
+    return {k: v if isinstance(v, str) else json.dumps(v) for k, v in provenance.items()}
+
+
+class KDBagWriter:
+    def __init__(self, path: str | Path, provenance: dict, block_steps: int = 64, compression: str = "zstd"):
+        from mcap.writer import CompressionType, Writer
+
+        self.path = Path(path)
+        if self.path.exists():
+            raise VkdError(f"{self.path} already exists; a bag is never overwritten",
+                           "choose a new --out, or remove the old bag yourself")
+        try:
+            self.path.mkdir(parents=True)
+            (self.path / "vkd_provenance.json").write_text(json.dumps(provenance, indent=2))
+            self.stream = open(self.path / bag_file_name(self.path), "wb")
+        except OSError as error:
+            raise VkdError(f"cannot create the bag at {self.path}: {error.strerror or error}",
+                           "pick a writable location with free space for --out") from None
+        self.provenance = flat_provenance(provenance)
+        self.block_steps = block_steps
+        kinds = {"zstd": CompressionType.ZSTD, "none": CompressionType.NONE, "lz4": CompressionType.LZ4}
+        self.writer = Writer(self.stream, compression=kinds[compression])
+        self.writer.start(profile="ros2", library=MCAP_LIBRARY)
+        self.channels = {}
+        for topic, typename in bf.TYPES.items():
+            schema = self.writer.register_schema(name=typename, encoding="ros2msg", data=bf.msgdef(typename).encode())
+            self.channels[topic] = self.writer.register_channel(
+                topic=topic, message_encoding="cdr", schema_id=schema,
+                metadata={"offered_qos_profiles": yaml.safe_dump(bf.QOS), "topic_type_hash": bf.type_hash(typename)})
+        self.writer.add_metadata("vkd", self.provenance)
+        self.counts = {t: 0 for t in bf.TYPES}
+        self.start, self.end = None, None
+        self.small: list[tuple[str, int, bytes]] = []
+        self.images: list[tuple[int, bytes]] = []
+        self.steps = 0
+        self.steps_flushed = 0
+        self.closed = False
+        self.writer.flush()
+        self.good_offset = self.stream.tell()
+
+    def _note(self, stamp: int) -> None:
+        self.start = stamp if self.start is None else min(self.start, stamp)
+        self.end = stamp if self.end is None else max(self.end, stamp)
+
+    def add_step(self, stamp: int, obs: bytes, features: bytes, action: bytes, transition: bytes) -> None:
+        """All parts of one completed step, logged at the step's stamp."""
+        self.small += [(bf.FEATURES, stamp, features), (bf.ACTION, stamp, action), (bf.TRANSITION, stamp, transition)]
+        self.images.append((stamp, obs))
+        self.steps += 1
+        if len(self.images) >= self.block_steps:
+            self.flush_block()
+
+    def add_episode(self, stamp: int, data: bytes) -> None:
+        self.small.append((bf.EPISODE, stamp, data))
+
+    def flush_block(self) -> None:
+        """Write the buffered small parts, then the images, each into chunks of their own."""
+        for topic, stamp, data in self.small:
+            self._write(topic, stamp, data)
+        self.writer.flush()
+        for stamp, data in self.images:
+            self._write(bf.OBS, stamp, data)
+        self.writer.flush()
+        self.small, self.images = [], []
+        self.steps_flushed = self.steps
+        self.good_offset = self.stream.tell()
+
+    def _write(self, topic: str, stamp: int, data: bytes) -> None:
+        self.writer.add_message(self.channels[topic], log_time=stamp, data=data, publish_time=stamp,
+                                sequence=self.counts[topic])
+        self.counts[topic] += 1
+        self._note(stamp)
+
+    def metadata(self) -> dict:
+        return rosbag2_metadata(self.path, self.counts, self.start or 0, self.end or 0, self.provenance)
+
+    def close(self) -> None:
+        if self.closed:
+            return
+        self.flush_block()
+        meta = self.metadata()
+        self.writer.add_metadata("rosbag2", {"serialized_metadata": yaml.safe_dump(meta, sort_keys=False)})
+        self.writer.finish()
+        self.stream.close()
+        write_metadata_yaml(self.path, meta)
+        self.closed = True
+
+    def abandon(self) -> None:
+        """After a write error: cut the file back to the last complete block and close it properly
+        (in place, so it needs almost no free space). Raises if even that fails."""
+        from vkd_train.bag_repair import repair
+
+        try:
+            self.stream.close()
+        except OSError:
+            pass
+        self.closed = True
+        os.truncate(self.path / bag_file_name(self.path), self.good_offset)
+        repair(self.path)

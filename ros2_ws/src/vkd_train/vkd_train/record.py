@@ -1,0 +1,146 @@
+"""``vkd record``: teacher rollouts over ROS 2 into a KD bag.
+
+Starts ``recorder`` and ``env_node`` as real ROS 2 processes (``ros2 run``) in lockstep, on a
+private DDS domain (``--domain-id``, default: one derived from the process id in 150..229) so no
+other node on your network can answer or disturb the recording, shows a progress bar per
+episode, and prints what was recorded. Ctrl-C stops both cleanly: the bag keeps every completed
+step.
+"""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+from importlib import metadata as importlib_metadata
+from pathlib import Path
+
+from vkd_env.envs import ENV_IDS
+from vkd_env.errors import VkdError
+
+PACKAGES = ("torch", "gymnasium", "pennylane", "pennylane_lightning", "rosbags", "mcap", "numpy", "opencv-python-headless",
+            "stable_baselines3", "ros-jazzy-rclpy")
+
+
+def file_sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def git_commit() -> str:
+    from vkd_policy.paths import repo_root
+
+    try:
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=repo_root(), capture_output=True, text=True,
+                                timeout=10).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=repo_root(),
+                               capture_output=True, text=True, timeout=10).stdout.strip()
+        return (commit or "unknown") + ("+dirty" if dirty else "")
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def package_versions() -> dict[str, str]:
+    out = {}
+    for name in PACKAGES:
+        try:
+            out[name] = importlib_metadata.version(name)
+        except importlib_metadata.PackageNotFoundError:
+            pass
+    return out
+
+
+def provenance(teacher: Path, env: str, seed: int, episodes: int, renderer: str = "fast") -> dict:
+    from vkd_policy.checkpoint import VERSION
+
+    return {"teacher": str(teacher), "teacher_sha256": file_sha256(teacher), "env_id": ENV_IDS[env],
+            "renderer": renderer, "seed": seed, "episode_seeds": f"{seed}..{seed + episodes - 1}",
+            "episodes": episodes, "vkd_version": VERSION, "git_commit": git_commit(),
+            "packages": package_versions(), "command": " ".join(sys.argv), "python": sys.version.split()[0],
+            "created_unix": int(time.time())}
+
+
+def ros2_command() -> str:
+    return shutil.which("ros2") or os.path.join(os.path.dirname(sys.executable), "ros2")
+
+
+def run(args: argparse.Namespace) -> int:
+    import json
+
+    from tqdm import tqdm
+
+    from vkd_policy import load_policy
+
+    out, teacher = Path(args.out), Path(args.teacher)
+    if out.exists():
+        raise VkdError(f"{out} already exists; a bag is never overwritten", "choose a new --out")
+    policy = load_policy(teacher, expect_head="teacher")  # refuse a bad teacher before starting anything
+    if policy.metadata["env_id"] != ENV_IDS[args.env]:
+        raise VkdError(f"{teacher} is a teacher for {policy.metadata['env_id']}, not {ENV_IDS[args.env]}",
+                       "pass --env matching the teacher")
+    if args.episodes < 1:
+        raise VkdError("--episodes must be at least 1")
+    domain = args.domain_id if args.domain_id is not None else 150 + os.getpid() % 80
+    env = dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
+    import base64
+
+    prov = base64.b64encode(json.dumps(provenance(teacher, args.env, args.seed, args.episodes)).encode()).decode()
+    ros2 = ros2_command()
+    recorder = subprocess.Popen([ros2, "run", "vkd_train", "recorder", "--ros-args", "-p", f"teacher:={teacher}",
+                                 "-p", f"out:={out}", "-p", f"episodes:={args.episodes}", "-p", f"provenance_b64:={prov}"],
+                                env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    env_node = subprocess.Popen([ros2, "run", "vkd_env", "env_node", "--ros-args", "-p", f"env:={args.env}",
+                                 "-p", f"seed:={args.seed}", "-p", f"episodes:={args.episodes}"],
+                                env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    bar = tqdm(total=args.episodes, desc=f"record {out.name}", unit="ep")
+    lines: list[str] = []
+    returns: list[float] = []
+
+    def follow():
+        for line in recorder.stdout:
+            lines.append(line)
+            m = re.search(r"episode (\d+): return ([-0-9.e]+), (\d+) steps \((\d+) recorded\)", line)
+            if m:
+                returns.append(float(m.group(2)))
+                bar.set_postfix(ret=m.group(2), steps=m.group(4))
+                bar.update(1)
+
+    reader = threading.Thread(target=follow, daemon=True)
+    reader.start()
+    try:
+        code = recorder.wait()
+    except KeyboardInterrupt:
+        for p in (recorder, env_node):
+            if p.poll() is None:
+                p.send_signal(signal.SIGINT)
+        code = recorder.wait()
+        bar.close()
+        print(f"vkd record: interrupted; {out} was closed with every completed step (`vkd bag info {out}`)",
+              file=sys.stderr)
+        env_node.wait(timeout=20)
+        return 130
+    finally:
+        reader.join(timeout=5)
+        bar.close()
+    if env_node.poll() is None:
+        try:
+            env_node.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            env_node.send_signal(signal.SIGINT)
+            env_node.wait(timeout=10)
+    if code != 0:
+        tail = "".join(lines[-8:])
+        raise VkdError(f"the recorder stopped with exit code {code}:\n{tail}",
+                       f"see the message above; a partial bag is readable, `vkd bag repair {out}` if it is not")
+    mean = sum(returns) / len(returns) if returns else float("nan")
+    print(f"recorded {len(returns)} episodes into {out} (mean return {mean:.1f}); inspect with `vkd bag info {out}`")
+    return 0

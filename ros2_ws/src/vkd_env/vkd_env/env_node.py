@@ -37,13 +37,13 @@ import rclpy
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import Image, JointState, Joy
 from std_srvs.srv import Trigger
 
 from vkd_env.envs import ENV_IDS, MAX_STEPS, PixelEnv
+from vkd_env.spin import spin_until
 
 OBS_TOPIC, ACTION_TOPIC, EPISODE_TOPIC, RESET_SERVICE = "/vkd/observation", "/vkd/action", "/vkd/episode", "/vkd/reset"
 TRANSITION_TOPIC = "/vkd/transition"
@@ -257,14 +257,9 @@ def main(args: list[str] | None = None) -> int:
         rclpy.try_shutdown()
         return 2
     try:
-        while rclpy.ok() and not node.done:
-            rclpy.spin_once(node, timeout_sec=0.1)
-        if node.done:  # let reliable subscribers take the last messages, then leave
-            end = time.monotonic() + 1.0
-            while rclpy.ok() and time.monotonic() < end:
-                rclpy.spin_once(node, timeout_sec=0.05)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
+        if not spin_until(node, lambda: node.done):
+            end = time.monotonic() + 1.0  # let reliable subscribers take the last messages, then leave
+            spin_until(node, lambda: time.monotonic() > end, period=0.05)
     finally:
         node.destroy_node()
         rclpy.try_shutdown()

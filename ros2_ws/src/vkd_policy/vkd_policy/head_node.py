@@ -33,13 +33,13 @@ import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from sensor_msgs.msg import Image, Joy
 
 from vkd_env.env_node import ACTION_QOS, ACTION_TOPIC, OBS_QOS, OBS_TOPIC, image_to_observation
 from vkd_env.envs import ENV_IDS
 from vkd_env.errors import VkdError
+from vkd_env.spin import spin_until
 from vkd_policy import paths
 
 HEADS = ("teacher", "d512", "d16", "d8", "angle", "amplitude")
@@ -197,9 +197,7 @@ def main(args: list[str] | None = None) -> int:
     rclpy.init(args=args)
     node = HeadNode()
     try:
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
+        spin_until(node)
     finally:
         node.destroy_node()
         rclpy.try_shutdown()

@@ -56,7 +56,7 @@ class ChunkInfo:
         return set(self.channel_counts) <= set(self.index_offsets)
 
 
-def _chunk_channels(body: bytes) -> tuple[ChunkInfo, dict[int, int]]:
+def _chunk_channels(body: bytes, found: "Scan | None" = None) -> tuple[ChunkInfo, dict[int, int]]:
     t0, t1, usize, _crc = struct.unpack_from("<QQQI", body, 0)
     compression, at = _str(body, 28)
     (rlen,) = struct.unpack_from("<Q", body, at)
@@ -76,6 +76,8 @@ def _chunk_channels(body: bytes) -> tuple[ChunkInfo, dict[int, int]]:
         if op == OP_MESSAGE:
             (cid,) = struct.unpack_from("<H", data, pos + 9)
             counts[cid] = counts.get(cid, 0) + 1
+        elif found is not None and op in (OP_SCHEMA, OP_CHANNEL):  # writers may put these in chunks
+            found.add_record(op, bytes(data[pos:pos + 9 + length]))
         pos += 9 + length
     info = ChunkInfo(0, 0, t0, t1, compression, rlen, usize, counts)
     return info, counts
@@ -89,6 +91,17 @@ class Scan:
     metadata: list[tuple[int, int, str, dict]] = field(default_factory=list)  # offset, length, name, map
     cut: int = len(MAGIC)
     finished: bool = False
+
+    def add_record(self, op: int, raw: bytes) -> None:
+        body = raw[9:]
+        if op == OP_SCHEMA:
+            (sid,) = struct.unpack_from("<H", body, 0)
+            if sid not in {i for i, _ in self.schemas}:
+                self.schemas.append((sid, raw))
+        else:
+            cid, _schema = struct.unpack_from("<HH", body, 0)
+            topic, _ = _str(body, 4)
+            self.channels.setdefault(cid, (topic, raw))
 
 
 def scan(buf: bytes) -> Scan:
@@ -117,14 +130,8 @@ def scan(buf: bytes) -> Scan:
             break
         if op == OP_HEADER:
             s.cut = end
-        elif op == OP_SCHEMA:
-            (sid,) = struct.unpack_from("<H", body, 0)
-            s.schemas.append((sid, buf[pos:end]))
-            s.cut = end
-        elif op == OP_CHANNEL:
-            cid, _schema = struct.unpack_from("<HH", body, 0)
-            topic, _ = _str(body, 4)
-            s.channels[cid] = (topic, buf[pos:end])
+        elif op in (OP_SCHEMA, OP_CHANNEL):
+            s.add_record(op, buf[pos:end])
             s.cut = end
         elif op == OP_METADATA:
             name, at = _str(body, 0)
@@ -132,7 +139,7 @@ def scan(buf: bytes) -> Scan:
             s.metadata.append((pos, end - pos, name, values))
             s.cut = end
         elif op == OP_CHUNK:
-            info, _ = _chunk_channels(body)
+            info, _ = _chunk_channels(body, s)
             info.start, info.end = pos, end
             if not info.channel_counts:
                 s.chunks.append(info)

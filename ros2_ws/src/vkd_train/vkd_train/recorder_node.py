@@ -22,7 +22,6 @@ import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from rcl_interfaces.msg import ParameterDescriptor
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.serialization import serialize_message
 from sensor_msgs.msg import Image, JointState, Joy
@@ -30,6 +29,7 @@ from sensor_msgs.msg import Image, JointState, Joy
 from vkd_env.env_node import (ACTION_QOS, ACTION_TOPIC, EPISODE_QOS, EPISODE_TOPIC, OBS_QOS, OBS_TOPIC,
                               TRANSITION_TOPIC, image_to_observation, stamp_to_ns)
 from vkd_env.errors import VkdError
+from vkd_env.spin import spin_until
 from vkd_train import bag_format as bf
 
 
@@ -150,10 +150,7 @@ def main(args: list[str] | None = None) -> int:
         return 2
     code = 0
     try:
-        while rclpy.ok() and not node.finished:
-            rclpy.spin_once(node, timeout_sec=0.1)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
+        spin_until(node, lambda: node.finished)
     finally:
         code = node.close()
         node.destroy_node()

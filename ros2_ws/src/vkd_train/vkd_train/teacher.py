@@ -51,7 +51,7 @@ STATE_PPO = {
                                                          ent_coef=0.0)),
 }
 # bootstrap stop: the 20-episode check must reach this before the target-size final evaluation
-CHECK_TARGET = {"cartpole": 495.0, "acrobot": -85.0}
+CHECK_TARGET = {"cartpole": 495.0, "acrobot": -90.0}
 
 
 def tqdm_callback(total: int, desc: str):

@@ -1,0 +1,27 @@
+"""Spinning a node until it is done or the process is asked to stop (SIGINT/SIGTERM).
+
+rclpy turns SIGINT and SIGTERM into a context shutdown: ``spin`` then raises
+``ExternalShutdownException``, and a callback caught half-way (a publish on the now invalid
+context) raises an ``RCLError``. Both mean "stop" here, so every vkd node shuts down cleanly,
+with exit code 0 and no traceback, and runs its own clean-up.
+"""
+from __future__ import annotations
+
+from typing import Callable
+
+import rclpy
+from rclpy.executors import ExternalShutdownException
+
+
+def spin_until(node, done: Callable[[], bool] = lambda: False, period: float = 0.1) -> bool:
+    """Spin ``node`` until ``done()`` or shutdown; returns True if it ended by shutdown."""
+    try:
+        while rclpy.ok() and not done():
+            rclpy.spin_once(node, timeout_sec=period)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        return True
+    except Exception:  # noqa: BLE001 - only swallowed when the context is already shut down
+        if rclpy.ok():
+            raise
+        return True
+    return not rclpy.ok()

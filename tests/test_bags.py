@@ -1,0 +1,207 @@
+"""KD bags: recording over real ROS 2 processes, signals, repair, write errors, readers, alignment."""
+from __future__ import annotations
+
+import json
+import os
+import resource
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from models import make_models
+from vkd_env.errors import VkdError
+from vkd_train import bag_format as bf
+from vkd_train import dataset
+from vkd_train.bag_writer import KDBagWriter
+
+BIN = Path(sys.executable).parent
+VKD, ROS2 = str(BIN / "vkd"), str(BIN / "ros2")
+
+
+@pytest.fixture(scope="module")
+def teacher(tmp_path_factory):
+    home = make_models(tmp_path_factory.mktemp("home"))
+    return home / "models/teachers/cartpole_seed0.pt"
+
+
+@pytest.fixture(scope="module")
+def recorded(teacher, tmp_path_factory):
+    out = tmp_path_factory.mktemp("bags") / "rec"
+    done = subprocess.run([VKD, "record", "--teacher", str(teacher), "--env", "cartpole", "--episodes", "4",
+                           "--out", str(out), "--seed", "3"], capture_output=True, text=True, timeout=180)
+    assert done.returncode == 0, done.stdout + done.stderr
+    return out
+
+
+@pytest.mark.slow
+def test_recorded_bag_is_rosbag2_v9_mcap_with_provenance_and_teacher_returns(recorded, teacher):
+    meta = yaml.safe_load((recorded / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    assert meta["version"] == 9 and meta["storage_identifier"] == "mcap"
+    topics = {t["topic_metadata"]["name"]: t for t in meta["topics_with_message_count"]}
+    assert set(topics) == set(bf.TYPES)
+    for t in topics.values():
+        assert isinstance(t["topic_metadata"]["offered_qos_profiles"], list)
+        assert t["topic_metadata"]["type_description_hash"].startswith("RIHS01_")
+    prov = meta["custom_data"]
+    assert prov["env_id"] == "vkd/CartPolePixels-v0" and len(prov["teacher_sha256"]) == 64
+    for key in ("renderer", "seed", "vkd_version", "git_commit", "packages", "command"):
+        assert key in prov
+    data = dataset.load(recorded)
+    assert data.n_episodes == 4 and topics[bf.FEATURES]["message_count"] == len(data)
+    # the recorded episodes are the teacher's own greedy episodes with seeds 3, 4, 5, 6
+    from vkd_policy import load_policy
+    from vkd_train.evaluation import evaluate
+
+    policy = load_policy(teacher)
+    ref = evaluate(policy.act, "cartpole", episodes=4, seed=3)
+    returns = [float(data.rewards[data.episode_ids == e].sum()) for e in np.unique(data.episode_ids)]
+    assert returns == ref["returns"]
+    # features and logits are the teacher's on the recorded observations
+    from rosbags.highlevel import AnyReader
+    from vkd_env.env_node import image_to_observation
+
+    with AnyReader([recorded], default_typestore=bf.typestore()) as r:
+        conn = [c for c in r.connections if c.topic == bf.OBS]
+        obs = [r.deserialize(raw, c.msgtype) for c, _, raw in r.messages(connections=conn)][:5]
+    frames = np.stack([np.frombuffer(bytes(m.data), np.uint8).reshape(84, 84, 4).transpose(2, 0, 1) for m in obs])
+    np.testing.assert_allclose(policy.features(frames).numpy(), data.features[:5], rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.slow
+def test_both_readers_and_both_libraries_agree(recorded):
+    fast, slow = dataset.read_bag(recorded, "fast"), dataset.read_bag(recorded, "rosbags")
+    for name in ("stamps", "features", "logits", "actions", "transitions"):
+        np.testing.assert_array_equal(getattr(fast, name), getattr(slow, name))
+    from mcap_ros2.reader import read_ros2_messages
+
+    counts = {}
+    for m in read_ros2_messages(str(next(recorded.glob("*.mcap")))):
+        counts[m.channel.topic] = counts.get(m.channel.topic, 0) + 1
+    assert counts[bf.OBS] == counts[bf.FEATURES] == len(fast.stamps)
+
+
+@pytest.mark.slow
+def test_an_existing_bag_path_is_never_overwritten(recorded, teacher):
+    before = sorted((p.name, p.stat().st_size) for p in recorded.iterdir())
+    done = subprocess.run([VKD, "record", "--teacher", str(teacher), "--env", "cartpole", "--episodes", "1",
+                           "--out", str(recorded)], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2 and "already exists" in done.stderr and "Traceback" not in done.stderr
+    assert sorted((p.name, p.stat().st_size) for p in recorded.iterdir()) == before
+
+
+def _start_pair(procs, teacher, out, episodes, domain, **popen):
+    env = dict(os.environ, ROS_DOMAIN_ID=str(domain))
+    rec = procs.start([ROS2, "run", "vkd_train", "recorder", "--ros-args", "-p", f"teacher:={teacher}",
+                       "-p", f"out:={out}", "-p", f"episodes:={episodes}"], env=env, **popen)
+    node = procs.start([ROS2, "run", "vkd_env", "env_node", "--ros-args", "-p", "env:=cartpole",
+                        "-p", f"episodes:={episodes}"], env=env)
+    return rec, node
+
+
+def _wait_steps(out: Path, minimum_bytes: int, timeout: float = 60):
+    end = time.monotonic() + timeout
+    f = out / f"{out.name}_0.mcap"
+    while time.monotonic() < end:
+        if f.is_file() and f.stat().st_size >= minimum_bytes:
+            return
+        time.sleep(0.1)
+    raise AssertionError("the recording did not progress")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_a_signal_mid_episode_leaves_a_closed_readable_bag(procs, teacher, tmp_path, sig):
+    out = tmp_path / "sig"
+    rec, _ = _start_pair(procs, teacher, out, 200, 40 + int(sig))
+    _wait_steps(out, 200_000)
+    rec.send_signal(sig)
+    log, _ = rec.communicate(timeout=30)
+    assert rec.returncode == 0, log
+    assert (out / "metadata.yaml").is_file()
+    data = dataset.load(out)
+    assert len(data) > 64
+    meta = yaml.safe_load((out / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    counts = {t["topic_metadata"]["name"]: t["message_count"] for t in meta["topics_with_message_count"]}
+    assert counts[bf.OBS] == counts[bf.FEATURES] == counts[bf.TRANSITION] == len(data)  # only completed steps
+
+
+@pytest.mark.slow
+def test_sigkill_then_repair_keeps_all_but_the_last_block(procs, teacher, tmp_path):
+    out = tmp_path / "kill"
+    rec, _ = _start_pair(procs, teacher, out, 200, 47)
+    _wait_steps(out, 600_000)
+    os.killpg(rec.pid, signal.SIGKILL)
+    rec.wait(timeout=10)
+    assert not (out / "metadata.yaml").exists()
+    with pytest.raises(VkdError, match="bag repair"):
+        dataset.load(out)
+    done = subprocess.run([VKD, "bag", "repair", str(out)], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0 and "repaired" in done.stdout, done.stdout + done.stderr
+    data = dataset.load(out)
+    assert len(data) >= 64 and len(data) % 64 == 0  # whole blocks survive, the unfinished one is gone
+    from rosbags.highlevel import AnyReader
+
+    with AnyReader([out], default_typestore=bf.typestore()) as r:
+        assert sum(1 for _ in r.messages()) >= 4 * len(data)
+    info = subprocess.run([VKD, "bag", "info", str(out), "--json"], capture_output=True, text=True, timeout=60)
+    assert json.loads(info.stdout)["provenance"]["teacher"] == str(teacher)
+
+
+@pytest.mark.slow
+def test_a_write_error_stops_the_recording_and_leaves_a_readable_bag(procs, teacher, tmp_path):
+    out = tmp_path / "full"
+    limit = 400_000  # bytes: the file-size limit makes a write fail like a full disk
+
+    def limit_files():
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+
+    rec, _ = _start_pair(procs, teacher, out, 500, 49, preexec_fn=limit_files)
+    log, _ = rec.communicate(timeout=120)
+    assert rec.returncode == 1, log
+    assert "write error" in log and "readable" in log
+    data = dataset.load(out)
+    assert len(data) >= 64
+
+
+def _write_bag(path, steps, drop_transition_at=None, wrong_header_at=None):
+    w = KDBagWriter(path, {"test": True}, block_steps=8)
+    for k in range(steps):
+        stamp = 1_000 + k
+        header = stamp + 1 if k == wrong_header_at else stamp
+        tr = bf.encode_transition(header, [1.0, 0.0, 0.0, k // 5, k % 5])
+        if k == drop_transition_at:
+            tr = None
+        w.small += [(bf.FEATURES, stamp, bf.encode_features(np.full(512, k, np.float32))),
+                    (bf.ACTION, stamp, bf.encode_action(header, np.array([0.1, k], np.float32), k % 2))]
+        if tr is not None:
+            w.small.append((bf.TRANSITION, stamp, tr))
+        w.images.append((stamp, b"\x00" * 8))
+    w.close()
+    return path
+
+
+def test_misaligned_or_missing_step_parts_fail_loudly(tmp_path):
+    good = dataset.load(_write_bag(tmp_path / "good", 20))
+    assert len(good) == 20 and good.n_episodes == 4
+    with pytest.raises(dataset.DatasetError, match="misaligned"):
+        dataset.load(_write_bag(tmp_path / "missing", 20, drop_transition_at=7))
+    with pytest.raises(dataset.DatasetError, match="header stamp"):
+        dataset.load(_write_bag(tmp_path / "wrong", 20, wrong_header_at=3))
+    with pytest.raises(dataset.DatasetError, match="misaligned"):
+        dataset.load(_write_bag(tmp_path / "missing2", 20, drop_transition_at=7), reader="rosbags")
+
+
+def test_budget_takes_whole_episodes_deterministically(tmp_path):
+    bag = _write_bag(tmp_path / "b", 50)  # 10 episodes of 5 steps
+    a, b = dataset.load(bag, budget=17, seed=1), dataset.load(bag, budget=17, seed=1)
+    assert len(a) == 15 and a.n_episodes == 3  # whole episodes only, at most the budget
+    np.testing.assert_array_equal(a.features, b.features)
+    c = dataset.load(bag, budget=17, seed=2)
+    assert not np.array_equal(a.episode_ids, c.episode_ids)
+    assert len(dataset.load(bag, budget=3, seed=0)) == 3  # not one episode fits: the first is cut

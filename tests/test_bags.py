@@ -205,3 +205,27 @@ def test_budget_takes_whole_episodes_deterministically(tmp_path):
     c = dataset.load(bag, budget=17, seed=2)
     assert not np.array_equal(a.episode_ids, c.episode_ids)
     assert len(dataset.load(bag, budget=3, seed=0)) == 3  # not one episode fits: the first is cut
+
+
+@pytest.mark.slow
+def test_player_replays_a_bag_in_lockstep_with_a_head_node(procs, recorded, teacher):
+    env = dict(os.environ, ROS_DOMAIN_ID="61", VKD_HOME=str(teacher.parents[2]))
+    head = procs.start([ROS2, "run", "vkd_policy", "head_node", "--ros-args", "-p", "head:=teacher"], env=env)
+    done = subprocess.run([VKD, "bag", "play", str(recorded)], env=env, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stdout + done.stderr
+    steps = len(dataset.load(recorded))
+    assert f"answered {steps}/{steps} observations; action agreement with the teacher 1.0000" in done.stdout
+    assert head.poll() is None
+
+
+@pytest.mark.slow
+def test_agreement_of_a_student_against_the_recorded_teacher(recorded, teacher):
+    out = subprocess.run([VKD, "agreement", "--bag", str(recorded), "--policy", str(teacher), "--json"],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    r = json.loads(out.stdout)
+    assert r["agreement"] == 1.0 and r["mean_kl"] < 1e-6  # the teacher agrees with itself
+    head = teacher.parents[1] / "heads" / "cartpole_seed0_d8.pt"
+    r = json.loads(subprocess.run([VKD, "agreement", "--bag", str(recorded), "--policy", str(head), "--teacher",
+                                   str(teacher), "--json"], capture_output=True, text=True, timeout=120).stdout)
+    assert 0.0 <= r["agreement"] <= 1.0 and r["mean_kl"] > 0  # an untrained head differs

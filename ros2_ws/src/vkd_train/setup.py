@@ -21,6 +21,7 @@ setup(
         "console_scripts": [
             "vkd = vkd_train.cli:main",
             "recorder = vkd_train.recorder_node:main",
+            "player = vkd_train.player_node:main",
         ],
     },
 )

@@ -63,3 +63,17 @@ def repair(args: argparse.Namespace) -> int:
         print(f"repaired {args.path}: kept {result['chunks']} chunks ({msgs}); dropped {result['bytes_dropped']} "
               "bytes of an unfinished block")
     return 0
+
+
+def play(args: argparse.Namespace) -> int:
+    """``vkd bag play``: the player node in this shell's ROS domain (Ctrl-C stops it)."""
+    import os
+    import subprocess
+
+    from vkd_train.record import ros2_command
+
+    if not (Path(args.path) / "metadata.yaml").is_file():
+        raise VkdError(f"{args.path} is not a bag directory", "pass a bag written by vkd record")
+    cmd = [ros2_command(), "run", "vkd_train", "player", "--ros-args", "-p", f"bag:={args.path}",
+           "-p", f"mode:={args.mode}", "-p", f"rate_hz:={float(args.rate)}"]
+    return subprocess.call(cmd, env=dict(os.environ))

@@ -97,12 +97,18 @@ def build_parser() -> argparse.ArgumentParser:
         q.add_argument("path")
         if name == "info":
             _json(q)
-        q.set_defaults(func=_target(f"vkd_train.bag_tools:{name}") if name != "play" else _pending("bag play", 6))
+        if name == "play":
+            q.add_argument("--mode", choices=("lockstep", "rate"), default="lockstep",
+                           help="lockstep: next observation once the previous is answered; rate: at --rate Hz")
+            q.add_argument("--rate", type=float, default=50.0, help="observations per second in rate mode")
+        q.set_defaults(func=_target(f"vkd_train.bag_tools:{name}"))
 
     p = sub.add_parser("agreement", help="action agreement and KL of a student against a recorded teacher")
     p.add_argument("--bag", required=True)
-    p.add_argument("--policy", required=True)
-    p.set_defaults(func=_pending("agreement", 6))
+    p.add_argument("--policy", required=True, help="a head (composed with its teacher) or a teacher checkpoint")
+    p.add_argument("--teacher", default=None, help="teacher checkpoint for a head (default: the one the head names)")
+    _json(p)
+    p.set_defaults(func=_target("vkd_train.agreement:run"))
 
     p = sub.add_parser("distill", help="distil a head offline from KD bags and evaluate it")
     p.add_argument("--bag", nargs="+", required=True)
@@ -134,8 +140,13 @@ def build_parser() -> argparse.ArgumentParser:
     _seed(q)
     _json(q)
     q.set_defaults(func=_target("vkd_train.bench_heads:run"))
-    for name, issue, text in (("dataset", 6, "bag reading: fast CDR path vs rosbags AnyReader"),
-                              ("loop", 8, "lockstep steps/s and latency over ROS vs in-process")):
+    q = bench.add_parser("dataset", help="bag reading: fast CDR path vs rosbags AnyReader")
+    q.add_argument("--steps", type=int, default=50_000, help="steps of the synthetic bag (default 50000)")
+    q.add_argument("--bag", default=None, help="measure on this bag instead of a synthetic one")
+    _seed(q)
+    _json(q)
+    q.set_defaults(func=_target("vkd_train.bench_dataset:run"))
+    for name, issue, text in (("loop", 8, "lockstep steps/s and latency over ROS vs in-process"),):
         q = bench.add_parser(name, help=text)
         _seed(q)
         _json(q)

@@ -93,11 +93,10 @@ def _mcap_file(path: Path) -> Path:
 
 
 # ----------------------------------------------------------------------------- fast reader
-def _read_fast(path: Path) -> dict[str, tuple[np.ndarray, list[bytes] | np.ndarray]]:
-    """For each feature-level topic: (log times, payload matrix [n, size] uint8)."""
+def _read_fast(path: Path, wanted=(bf.FEATURES, bf.ACTION, bf.TRANSITION)) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """For each wanted topic: (log times, payload matrix [n, size] uint8), sorted by time."""
     from mcap.reader import make_reader
 
-    wanted = (bf.FEATURES, bf.ACTION, bf.TRANSITION)
     out: dict[str, list] = {t: [] for t in wanted}
     with open(_mcap_file(path), "rb") as f:
         try:
@@ -151,8 +150,7 @@ def _read_fast(path: Path) -> dict[str, tuple[np.ndarray, list[bytes] | np.ndarr
                     raise DatasetError(f"{path}: {channels[cid]} messages of differing sizes",
                                        "this bag was not written by vkd record")
                 log = buf[(offsets[:, None] + 15 + np.arange(8)).ravel()].reshape(-1, 8).view("<u8").ravel()
-                payload = buf[(offsets[:, None] + MESSAGE_DATA + np.arange(size)).ravel()].reshape(-1, size)
-                out[channels[cid]].append((log.astype(np.int64), payload))
+                out[channels[cid]].append((log.astype(np.int64), _rows(buf, offsets + MESSAGE_DATA, size)))
     merged = {}
     for topic in wanted:
         if not out[topic]:
@@ -162,6 +160,16 @@ def _read_fast(path: Path) -> dict[str, tuple[np.ndarray, list[bytes] | np.ndarr
         order = np.argsort(stamps, kind="stable")
         merged[topic] = (stamps[order], payload[order])
     return merged
+
+
+def _rows(buf: np.ndarray, starts: np.ndarray, size: int) -> np.ndarray:
+    """Copy ``size`` bytes at each start into an [n, size] matrix: a strided view when the records
+    are evenly spaced (the recorder's blocks), else a gather."""
+    steps = np.diff(starts)
+    if len(starts) > 1 and np.all(steps == steps[0]) and steps[0] >= size:
+        view = np.lib.stride_tricks.as_strided(buf[starts[0]:], shape=(len(starts), size), strides=(int(steps[0]), 1))
+        return view.copy()
+    return buf[(starts[:, None] + np.arange(size)).ravel()].reshape(-1, size)
 
 
 def _decode_fast(path: Path, parts: dict) -> BagArrays:
@@ -250,6 +258,15 @@ def read_bag(path: str | Path, reader: str = "fast") -> BagArrays:
         h.update(np.ascontiguousarray(a).tobytes())
     bag.sha256 = h.hexdigest()
     return bag
+
+
+def read_observations(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """The recorded observations of a KD bag: (stamps [N], uint8 [N, 4, 84, 84]), by stamp."""
+    path = Path(path)
+    stamps, payload = _read_fast(path, (bf.OBS,))[bf.OBS]
+    size = 84 * 84 * 4
+    frames = np.ascontiguousarray(payload[:, -size:]).reshape(-1, 84, 84, 4).transpose(0, 3, 1, 2)
+    return stamps, np.ascontiguousarray(frames)
 
 
 def _episodes(bag: BagArrays) -> list[np.ndarray]:

@@ -293,7 +293,10 @@ def run(args: argparse.Namespace) -> int:
         student = direct(args.env, args.seed, args.direct_steps, log)
         env_steps += args.direct_steps
     final = evaluate(student.act, args.env, episodes=100, seed=args.eval_seed, progress=True, desc="final evaluation")
-    wall = time.perf_counter() - t0
+    # wall time of the whole training, earlier (resumed) runs included: the stages' own times
+    earlier = [json.loads(line) for line in open(work / "log.jsonl")]
+    wall = sum(e.get("wall_s", 0.0) for e in earlier if e["event"] in ("state_teacher", "bootstrap", "finetune")
+               and e.get("status") != "resumed") + final["wall_s"]
     config.update(env_steps=env_steps, wall_s=round(wall, 1), eval_mean=final["mean"], eval_std=final["std"],
                   eval_seed=args.eval_seed, threads=args.threads)
     save_teacher(out, student.encoder, student.head, ENV_IDS[args.env], config)

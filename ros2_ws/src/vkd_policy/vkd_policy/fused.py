@@ -31,6 +31,11 @@ import torch
 
 LAYERS = 2
 
+# Saturated angles make amplitudes like cos(pi/2)^k: products underflow into subnormal floats,
+# which x86 handles ~100x slower (measured: 390 ms instead of 4 ms per training step on real
+# teacher features). Flushing them to zero changes nothing above 1e-38 and keeps steps fast.
+torch.set_flush_denormal(True)
+
 
 @lru_cache(maxsize=None)
 def _ring(n: int) -> tuple[torch.Tensor, torch.Tensor]:

@@ -110,12 +110,28 @@ def build_parser() -> argparse.ArgumentParser:
     _json(p)
     p.set_defaults(func=_target("vkd_train.agreement:run"))
 
-    p = sub.add_parser("distill", help="distil a head offline from KD bags and evaluate it")
-    p.add_argument("--bag", nargs="+", required=True)
+    p = sub.add_parser("distill", help="distil a head offline from KD bags and evaluate it",
+                       description="Train a head on a KD dataset with L = T^2 KL(softmax(zT/T) || softmax(zS/T)), "
+                       "evaluating the composed student in the pixel env; writes best.pt, final.pt, result.json.")
+    p.add_argument("--bag", nargs="+", required=True, help="KD bag directories (one teacher)")
     p.add_argument("--head", choices=HEADS, required=True)
-    p.add_argument("--out", required=True)
+    p.add_argument("--budget", type=int, default=None, help="at most this many steps, whole episodes (default: all)")
+    p.add_argument("--temperature", type=float, default=2.0, help="distillation temperature T (default 2)")
+    p.add_argument("--epochs", type=int, default=20)
+    p.add_argument("--batch-size", type=int, default=256)
+    p.add_argument("--lr", type=float, default=None, help="Adam learning rate (default 1e-3 classical, 1e-2 VQC)")
     _seed(p)
-    p.set_defaults(func=_pending("distill", 7))
+    p.add_argument("--eval-every", type=int, default=5, help="evaluate every K epochs (and at the end)")
+    p.add_argument("--eval-episodes", type=int, default=100)
+    p.add_argument("--eval-seed", type=int, default=1_000_000, help="seed of evaluation episode 0")
+    p.add_argument("--backend", choices=("fused", "default.qubit", "lightning.qubit"), default="fused",
+                   help="VQC simulator (VQC heads only)")
+    p.add_argument("--teacher", default=None, help="teacher checkpoint (default: the one the bags name)")
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch CPU threads (default 1: more threads on busy cores slow these small steps down)")
+    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--force", action="store_true", help="replace an existing result in --out")
+    p.set_defaults(func=_target("vkd_train.distill:run"))
 
     p = sub.add_parser("sweep", help="run a grid of distillations (resumable)")
     p.add_argument("config")

@@ -1,0 +1,235 @@
+"""``vkd distill``: offline policy distillation of a compact head from KD bags.
+
+Loss (Hinton/Rusu policy distillation, the paper's Eq. in Section 3):
+L = T^2 * mean_i KL(softmax(z^T_i / T) || softmax(z^S_i / T)).
+
+Every ``--eval-every`` epochs and at the end, the composed student (the teacher's frozen encoder +
+the head) plays ``--eval-episodes`` greedy episodes in the pixel env (episode i seeded with
+``--eval-seed`` + i, seeds the recording never used); ``best.pt`` (best evaluation) and ``final.pt``
+are kept, and ``result.json`` holds selected = max(final, best), final, drift = selected - final,
+every evaluation, head parameters, reduction vs D512, training time (evaluations excluded), the
+time spent inside the quantum simulation (forward and backward of the circuit) and its fraction,
+the dataset and teacher hashes, and the full configuration.
+
+Defaults, and why: T = 2 (soft targets carry the teacher's preferences between actions, which
+matters on CartPole where the teacher's margins are small; T = 1 learns the same but slower in
+our checks), Adam with lr 1e-3 for classical heads and 1e-2 for VQC heads (rotation angles move
+on a scale of radians; 1e-3 left the amplitude head far from converged), batch 256, 20 epochs.
+Deterministic for a seed: the batch order, initialisation and evaluation all derive from it.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from vkd_env.envs import ENV_IDS
+from vkd_env.errors import VkdError
+from vkd_policy import count_parameters, make_head
+from vkd_policy.policy import Policy, load_policy, save_head
+from vkd_train import dataset as ds
+from vkd_train.evaluation import evaluate
+
+QUANTUM = ("angle", "amplitude")
+DEFAULT_LR = {"classical": 1e-3, "quantum": 1e-2}
+
+
+def kd_loss(student_logits: torch.Tensor, teacher_logits: torch.Tensor, temperature: float) -> torch.Tensor:
+    t = temperature
+    return t * t * F.kl_div(F.log_softmax(student_logits / t, 1), F.softmax(teacher_logits / t, 1),
+                            reduction="batchmean")
+
+
+class CircuitTimer:
+    """Wall time inside the VQC simulation: the head's forward share plus the backward pass from
+    the circuit's outputs to its inputs/weights (measured with autograd hooks)."""
+
+    def __init__(self, head):
+        self.head = head
+        self.backward = 0.0
+        self._start = None
+        self._end = None
+
+    def attach(self, z: torch.Tensor, ends: list[torch.Tensor]) -> None:
+        def start(grad):
+            self._start = time.perf_counter()
+            return grad
+
+        def end(grad):
+            self._end = time.perf_counter()
+            return grad
+
+        z.register_hook(start)
+        for t in ends:
+            if t.requires_grad:
+                t.register_hook(end)
+
+    def settle(self) -> None:
+        if self._start is not None and self._end is not None and self._end >= self._start:
+            self.backward += self._end - self._start
+        self._start = self._end = None
+
+    @property
+    def total(self) -> float:
+        return getattr(self.head, "quantum_seconds", 0.0) + self.backward
+
+
+def _forward(head, features: torch.Tensor, timer: CircuitTimer | None) -> torch.Tensor:
+    if timer is None:
+        return head(features)
+    inputs = head.circuit_inputs(features)
+    start = time.perf_counter()
+    z = head.expectations(inputs)
+    head.quantum_seconds += time.perf_counter() - start
+    if torch.is_grad_enabled():
+        timer.attach(z, [inputs, head.weights])
+    return head.readout(z)
+
+
+def resolve_teacher(data: ds.KDDataset, bags: list[str], teacher: str | None) -> Path:
+    """The teacher the bags were recorded with (their provenance), checked by sha256."""
+    import yaml
+
+    from vkd_train.record import file_sha256
+
+    provenance = []
+    for b in bags:
+        meta = yaml.safe_load((Path(b) / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+        provenance.append(meta.get("custom_data") or {})
+    hashes = {p.get("teacher_sha256") for p in provenance}
+    if len(hashes) != 1 or None in hashes:
+        raise VkdError("the bags were recorded with different (or unnamed) teachers",
+                       "distil from bags of one teacher; their encoders define the feature space")
+    path = Path(teacher or provenance[0]["teacher"])
+    if not path.is_absolute() and not path.is_file():
+        from vkd_policy.paths import repo_root
+
+        path = repo_root() / path
+    if not path.is_file():
+        raise VkdError(f"teacher {path} (named by the bag) not found", "pass --teacher PATH")
+    if file_sha256(path) != hashes.pop():
+        raise VkdError(f"{path} is not the teacher these bags were recorded with (sha256 differs)",
+                       "pass --teacher with the checkpoint the bags name")
+    return path
+
+
+def distill(cfg: dict, progress: bool = True) -> dict:
+    out = Path(cfg["out"])
+    out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(cfg["seed"])
+    torch.set_num_threads(cfg.get("threads", 1))
+    data = ds.load(cfg["bag"], budget=cfg["budget"], seed=cfg["seed"])
+    teacher_path = resolve_teacher(data, cfg["bag"], cfg.get("teacher"))
+    teacher = load_policy(teacher_path, expect_head="teacher")
+    env_name = next(k for k, v in ENV_IDS.items() if v == teacher.metadata["env_id"])
+    n_actions = data.n_actions
+    head = make_head(cfg["head"], n_actions, backend=cfg["backend"])
+    quantum = cfg["head"] in QUANTUM
+    lr = cfg["lr"] if cfg["lr"] is not None else DEFAULT_LR["quantum" if quantum else "classical"]
+    opt = torch.optim.Adam(head.parameters(), lr=lr)
+    timer = CircuitTimer(head) if quantum else None
+    features = torch.as_tensor(data.features)
+    targets = torch.as_tensor(data.logits)
+    gen = torch.Generator().manual_seed(cfg["seed"])
+    evals, best = [], None
+    policy = Policy(teacher.encoder, head, {**teacher.metadata, "head": cfg["head"]})
+
+    def evaluate_now(epoch: int) -> dict:
+        head.eval()
+        t0, q0 = time.perf_counter(), getattr(head, "quantum_seconds", 0.0)
+        r = evaluate(policy.act, env_name, cfg["eval_episodes"], cfg["eval_seed"])
+        if quantum:
+            head.quantum_seconds = q0  # evaluation is not training time
+        head.train()
+        return {"epoch": epoch, "mean": r["mean"], "std": r["std"], "returns": r["returns"],
+                "seconds": time.perf_counter() - t0}
+
+    def save(name: str) -> None:
+        save_head(out / name, cfg["head"], head, n_actions, teacher.metadata["env_id"],
+                  teacher.metadata["encoder_sha256"], str(teacher_path), cfg)
+
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=cfg["epochs"], desc=f"distill {cfg['head']}", unit="epoch")
+    train_seconds, losses = 0.0, []
+    head.train()
+    for epoch in range(1, cfg["epochs"] + 1):
+        t0 = time.perf_counter()
+        order = torch.randperm(len(features), generator=gen)
+        total = 0.0
+        for i in range(0, len(order), cfg["batch_size"]):
+            idx = order[i:i + cfg["batch_size"]]
+            loss = kd_loss(_forward(head, features[idx], timer), targets[idx], cfg["temperature"])
+            opt.zero_grad()
+            loss.backward()
+            if timer is not None:
+                timer.settle()
+            opt.step()
+            total += loss.item() * len(idx)
+        train_seconds += time.perf_counter() - t0
+        losses.append(total / len(order))
+        if epoch % cfg["eval_every"] == 0 or epoch == cfg["epochs"]:
+            e = evaluate_now(epoch)
+            evals.append(e)
+            if best is None or e["mean"] > best["mean"]:
+                best = e
+                save("best.pt")
+        if bar is not None:
+            bar.set_postfix(loss=f"{losses[-1]:.4f}", ret=f"{evals[-1]['mean']:.1f}" if evals else "-")
+            bar.update(1)
+    if bar is not None:
+        bar.close()
+    save("final.pt")
+    final = evals[-1]
+    selected = max(final["mean"], best["mean"])
+    params = count_parameters(head)
+    d512 = count_parameters(make_head("d512", n_actions))
+    quantum_s = timer.total if timer is not None else 0.0
+    result = {
+        "env": env_name, "head": cfg["head"], "backend": cfg["backend"] if quantum else None,
+        "selected": selected, "final": final["mean"], "final_std": final["std"], "best": best["mean"],
+        "best_epoch": best["epoch"], "drift": selected - final["mean"], "evaluations": evals,
+        "head_parameters": params, "reduction_vs_d512": 100.0 * (1 - params / d512),
+        "train_seconds": train_seconds, "quantum_seconds": quantum_s,
+        "quantum_fraction": quantum_s / train_seconds if train_seconds else 0.0,
+        "eval_seconds": sum(e["seconds"] for e in evals), "losses": losses,
+        "dataset": {"steps": len(data), "episodes": data.n_episodes, "sha256": data.sha256(), "bags": data.sources},
+        "teacher": {"path": str(teacher_path), "encoder_sha256": teacher.metadata["encoder_sha256"]},
+        "config": {**cfg, "lr": lr},
+    }
+    tmp = out / "result.json.tmp"
+    tmp.write_text(json.dumps(result, indent=2))
+    tmp.replace(out / "result.json")
+    return result
+
+
+def config_from_args(args: argparse.Namespace) -> dict:
+    return {"bag": [str(b) for b in args.bag], "head": args.head, "budget": args.budget, "temperature": args.temperature,
+            "epochs": args.epochs, "batch_size": args.batch_size, "lr": args.lr, "seed": args.seed,
+            "eval_every": args.eval_every, "eval_episodes": args.eval_episodes, "eval_seed": args.eval_seed,
+            "backend": args.backend, "out": str(args.out), "teacher": args.teacher, "threads": args.threads}
+
+
+def run(args: argparse.Namespace) -> int:
+    cfg = config_from_args(args)
+    if (Path(cfg["out"]) / "result.json").exists() and not args.force:
+        raise VkdError(f"{cfg['out']} already holds a result.json", "choose another --out, or pass --force")
+    if cfg["epochs"] < 1 or cfg["eval_every"] < 1 or cfg["batch_size"] < 1 or cfg["eval_episodes"] < 1:
+        raise VkdError("--epochs, --eval-every, --batch-size and --eval-episodes must be positive")
+    if cfg["temperature"] <= 0 or not math.isfinite(cfg["temperature"]):
+        raise VkdError(f"--temperature must be positive, got {cfg['temperature']}")
+    r = distill(cfg)
+    print(f"{r['head']} on {r['env']}: selected {r['selected']:.1f} (final {r['final']:.1f}, best {r['best']:.1f} at "
+          f"epoch {r['best_epoch']}, drift {r['drift']:.1f}); {r['head_parameters']} head parameters "
+          f"({r['reduction_vs_d512']:.1f}% fewer than D512); training {r['train_seconds']:.1f} s"
+          + (f", {100 * r['quantum_fraction']:.1f}% in the circuit simulation" if r["quantum_seconds"] else "")
+          + f"; wrote {cfg['out']}/result.json")
+    return 0

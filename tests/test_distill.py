@@ -1,0 +1,77 @@
+"""Distillation: the KD loss, determinism, result.json contents, and refusals."""
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from models import make_models
+from vkd_train.distill import kd_loss
+
+VKD = str(Path(sys.executable).parent / "vkd")
+
+
+def test_kd_loss_is_t_squared_times_mean_kl():
+    zs, zt = torch.randn(5, 3), torch.randn(5, 3)
+    T = 2.5
+    p, q = torch.softmax(zt / T, 1), torch.softmax(zs / T, 1)
+    expected = T * T * (p * (p.log() - q.log())).sum(1).mean()
+    torch.testing.assert_close(kd_loss(zs, zt, T), expected)
+    assert float(kd_loss(zt, zt, T)) == pytest.approx(0.0, abs=1e-6)
+
+
+@pytest.fixture(scope="module")
+def bag(tmp_path_factory):
+    home = make_models(tmp_path_factory.mktemp("home"), env="acrobot")
+    out = tmp_path_factory.mktemp("bags") / "acro"
+    teacher = home / "models/teachers/acrobot_seed0.pt"
+    done = subprocess.run([VKD, "record", "--teacher", str(teacher), "--env", "acrobot", "--episodes", "2",
+                           "--out", str(out)], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    return out, teacher
+
+
+def _distill(bag, out, head, seed=0, extra=()):
+    done = subprocess.run([VKD, "distill", "--bag", str(bag), "--head", head, "--epochs", "2", "--eval-every", "1",
+                           "--eval-episodes", "2", "--seed", str(seed), "--out", str(out), *extra],
+                          capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stdout + done.stderr
+    return json.loads((out / "result.json").read_text())
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("head", ["d8", "angle"])
+def test_distill_writes_a_complete_deterministic_result(bag, tmp_path, head):
+    path, teacher = bag
+    a = _distill(path, tmp_path / "a", head)
+    b = _distill(path, tmp_path / "b", head)
+    for key in ("selected", "final", "best", "drift", "losses", "head_parameters"):
+        assert a[key] == b[key], key
+    assert a["selected"] == max(a["final"], a["best"]) and math.isclose(a["drift"], a["selected"] - a["final"])
+    assert len(a["evaluations"]) == 2 and all(len(e["returns"]) == 2 for e in a["evaluations"])
+    assert a["head_parameters"] == {"d8": 4875, "angle": 4163}[head]
+    assert a["reduction_vs_d512"] == pytest.approx(100 * (1 - a["head_parameters"] / 33027))
+    assert a["dataset"]["sha256"] and a["teacher"]["encoder_sha256"]
+    assert (a["quantum_seconds"] > 0) == (head == "angle") and 0 <= a["quantum_fraction"] <= 1
+    assert (tmp_path / "a" / "best.pt").is_file() and (tmp_path / "a" / "final.pt").is_file()
+    from vkd_policy import load_policy
+
+    student = load_policy(tmp_path / "a" / "final.pt", teacher=teacher)
+    assert student.metadata["head"] == head
+    c = _distill(path, tmp_path / "c", head, seed=1)
+    assert c["losses"] != a["losses"]
+
+
+@pytest.mark.slow
+def test_distill_refuses_a_teacher_that_did_not_record_the_bag(bag, tmp_path):
+    path, _ = bag
+    other = make_models(tmp_path / "other", env="acrobot", seed=5) / "models/teachers/acrobot_seed0.pt"
+    done = subprocess.run([VKD, "distill", "--bag", str(path), "--head", "d8", "--teacher", str(other),
+                           "--out", str(tmp_path / "x"), "--epochs", "1"], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 2 and "sha256 differs" in done.stderr and "Traceback" not in done.stderr

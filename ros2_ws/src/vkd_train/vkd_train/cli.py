@@ -81,7 +81,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("record", help="record teacher rollouts over ROS 2 into an MCAP bag")
     p.add_argument("--teacher", required=True)
     p.add_argument("--env", choices=ENVS, required=True)
-    p.add_argument("--episodes", type=int, default=10)
+    p.add_argument("--episodes", type=int, default=10, help="episodes to record (ignored with --steps)")
+    p.add_argument("--steps", type=int, default=None,
+                   help="record whole episodes until at least this many steps (instead of --episodes)")
     p.add_argument("--out", required=True, help="bag directory to create (never overwritten)")
     _seed(p)
     p.add_argument("--domain-id", type=int, default=None,
@@ -136,13 +138,16 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("sweep", help="run a grid of distillations (resumable)")
     p.add_argument("config")
     p.add_argument("--executor", choices=("local", "ray"), default="local")
-    p.add_argument("--jobs", type=int, default=1)
-    p.set_defaults(func=_pending("sweep", 7))
+    p.add_argument("--jobs", type=int, default=1, help="parallel runs (local: processes)")
+    p.add_argument("--ray-address", default=None, help="Ray cluster address (default: RAY_ADDRESS or a local Ray)")
+    p.add_argument("--envs", nargs="+", choices=ENVS, default=None, help="only these envs of the grid")
+    p.add_argument("--teacher-seeds", nargs="+", type=int, default=None, help="only these teacher seeds of the grid")
+    p.set_defaults(func=_target("vkd_train.sweep:run"))
 
     p = sub.add_parser("report", help="tables (Markdown, CSV) and figures from a results folder")
     p.add_argument("results_dir")
-    p.add_argument("--out", required=True)
-    p.set_defaults(func=_pending("report", 7))
+    p.add_argument("--out", required=True, help="directory for report.md, tables (.md, .csv) and figures (.png)")
+    p.set_defaults(func=_target("vkd_train.report:run"))
 
     p = sub.add_parser("bench", help="side-by-side speed benchmarks, with ratios")
     bench = p.add_subparsers(dest="bench_command", metavar="BENCH", required=True)

@@ -63,7 +63,7 @@ def provenance(teacher: Path, env: str, seed: int, episodes: int, renderer: str 
     from vkd_policy.checkpoint import VERSION
 
     return {"teacher": str(teacher), "teacher_sha256": file_sha256(teacher), "env_id": ENV_IDS[env],
-            "renderer": renderer, "seed": seed, "episode_seeds": f"{seed}..{seed + episodes - 1}",
+            "renderer": renderer, "seed": seed, "episode_seeds": f"{seed}..{seed + episodes - 1}" if episodes > 0 else f"{seed} + k for episode k",
             "episodes": episodes, "vkd_version": VERSION, "git_commit": git_commit(),
             "packages": package_versions(), "command": " ".join(sys.argv), "python": sys.version.split()[0],
             "created_unix": int(time.time())}
@@ -87,21 +87,28 @@ def run(args: argparse.Namespace) -> int:
     if policy.metadata["env_id"] != ENV_IDS[args.env]:
         raise VkdError(f"{teacher} is a teacher for {policy.metadata['env_id']}, not {ENV_IDS[args.env]}",
                        "pass --env matching the teacher")
-    if args.episodes < 1:
+    steps = getattr(args, "steps", None)
+    if steps is not None:
+        if steps < 1:
+            raise VkdError("--steps must be at least 1")
+        args.episodes = 0  # env_node runs until the recorder has its steps
+    elif args.episodes < 1:
         raise VkdError("--episodes must be at least 1")
     domain = args.domain_id if args.domain_id is not None else 150 + os.getpid() % 80
     env = dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
     import base64
 
-    prov = base64.b64encode(json.dumps(provenance(teacher, args.env, args.seed, args.episodes)).encode()).decode()
+    prov = base64.b64encode(json.dumps(provenance(teacher, args.env, args.seed, args.episodes or -1)
+                                       | ({"min_steps": steps} if steps else {})).encode()).decode()
     ros2 = ros2_command()
     recorder = subprocess.Popen([ros2, "run", "vkd_train", "recorder", "--ros-args", "-p", f"teacher:={teacher}",
-                                 "-p", f"out:={out}", "-p", f"episodes:={args.episodes}", "-p", f"provenance_b64:={prov}"],
+                                 "-p", f"out:={out}", "-p", f"episodes:={args.episodes}", "-p", f"min_steps:={steps or 0}",
+                                 "-p", f"provenance_b64:={prov}"],
                                 env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     env_node = subprocess.Popen([ros2, "run", "vkd_env", "env_node", "--ros-args", "-p", f"env:={args.env}",
                                  "-p", f"seed:={args.seed}", "-p", f"episodes:={args.episodes}"],
                                 env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    bar = tqdm(total=args.episodes, desc=f"record {out.name}", unit="ep")
+    bar = tqdm(total=steps or args.episodes, desc=f"record {out.name}", unit="step" if steps else "ep")
     lines: list[str] = []
     returns: list[float] = []
 
@@ -111,8 +118,8 @@ def run(args: argparse.Namespace) -> int:
             m = re.search(r"episode (\d+): return ([-0-9.e]+), (\d+) steps \((\d+) recorded\)", line)
             if m:
                 returns.append(float(m.group(2)))
-                bar.set_postfix(ret=m.group(2), steps=m.group(4))
-                bar.update(1)
+                bar.set_postfix(ret=m.group(2), episodes=len(returns))
+                bar.update(int(m.group(3)) if steps else 1)
 
     reader = threading.Thread(target=follow, daemon=True)
     reader.start()
@@ -132,6 +139,8 @@ def run(args: argparse.Namespace) -> int:
         reader.join(timeout=5)
         bar.close()
     if env_node.poll() is None:
+        if steps:
+            env_node.send_signal(signal.SIGINT)  # it serves forever in --steps mode
         try:
             env_node.wait(timeout=10)
         except subprocess.TimeoutExpired:

@@ -7,7 +7,8 @@ For each observation it computes phi = f_T(o), the teacher logits z^T and a^T = 
 answers with the action (``/vkd/action``, stamped like the observation), and when env_node's
 ``/vkd/transition`` for that stamp arrives, writes the complete step (observation, features,
 logits + action, transition) under the step's stamp. Episode results are recorded too. It exits
-after ``episodes`` results (0 = until stopped).
+after ``episodes`` results, or at the first episode end once ``min_steps`` steps are recorded
+(0 = until stopped).
 
 Nothing lost: on SIGINT/SIGTERM the bag is closed properly with every completed step; a write
 error (disk full, permission) stops the recording with a clear message and the bag is cut back to
@@ -37,7 +38,8 @@ class RecorderNode(Node):
     def __init__(self) -> None:
         super().__init__("recorder")
         ro = ParameterDescriptor(read_only=True)
-        for name, default in (("teacher", ""), ("out", ""), ("episodes", 0), ("provenance_b64", ""), ("block_steps", 64)):
+        for name, default in (("teacher", ""), ("out", ""), ("episodes", 0), ("provenance_b64", ""), ("block_steps", 64),
+                              ("min_steps", 0)):
             self.declare_parameter(name, default, ro)
         import json
 
@@ -53,6 +55,7 @@ class RecorderNode(Node):
             raise VkdError("recorder needs -p teacher:=PATH and -p out:=BAG_DIR")
         self.policy = load_policy(teacher, expect_head="teacher")
         self.episodes = int(self.get_parameter("episodes").value)
+        self.min_steps = int(self.get_parameter("min_steps").value)
         import base64
 
         encoded = self.get_parameter("provenance_b64").value
@@ -62,6 +65,7 @@ class RecorderNode(Node):
         self.done_episodes = 0
         self.failed: str | None = None
         self.finished = False
+        self.stop_after: int | None = None  # stamp of the last step to record
         self.action_pub = self.create_publisher(Joy, ACTION_TOPIC, ACTION_QOS)
         self.create_subscription(Image, OBS_TOPIC, self._on_observation, OBS_QOS)
         self.create_subscription(JointState, TRANSITION_TOPIC, self._on_transition, EPISODE_QOS)
@@ -69,7 +73,7 @@ class RecorderNode(Node):
         self.get_logger().info(f"recording {teacher} into {out} ({self.episodes or 'until stopped'} episodes)")
 
     def _on_observation(self, msg: Image) -> None:
-        if self.finished:
+        if self.finished or self.stop_after is not None:
             return
         stamp = stamp_to_ns(msg.header.stamp)
         obs = image_to_observation(msg)
@@ -104,6 +108,12 @@ class RecorderNode(Node):
         self._guard(lambda: self.writer.add_step(stamp, obs_cdr, bf.encode_features(phi),
                                                  bf.encode_action(stamp, logits, action),
                                                  bf.encode_transition(stamp, list(msg.position))))
+        self._check_done()
+
+    def _check_done(self) -> None:
+        """Done once the stopping episode's last step is written (topics may arrive in any order)."""
+        if self.stop_after is not None and self.stop_after not in self.pending:
+            self.finished = True
 
     def _on_episode(self, msg: DiagnosticArray) -> None:
         if self.finished:
@@ -113,8 +123,9 @@ class RecorderNode(Node):
         values = {kv.key: kv.value for kv in msg.status[0].values}
         self.get_logger().info(f"episode {values.get('episode')}: return {values.get('return')}, "
                                f"{values.get('length')} steps ({self.writer.steps} recorded)")
-        if self.episodes and self.done_episodes >= self.episodes:
-            self.finished = True
+        if (self.episodes and self.done_episodes >= self.episodes) or (self.min_steps and self.writer.steps >= self.min_steps):
+            self.stop_after = stamp_to_ns(msg.header.stamp)
+            self._check_done()
 
     def close(self) -> int:
         """Close the bag: properly if all went well, cut back to the last block after a write error."""

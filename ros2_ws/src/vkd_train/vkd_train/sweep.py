@@ -1,0 +1,200 @@
+"""``vkd sweep CONFIG.yaml --executor local|ray --jobs N``: a grid of distillations, resumable.
+
+The grid is envs x teacher seeds x heads x budgets x replicas (a replica is a distillation seed).
+For each env and teacher seed the KD bag is recorded first if it is missing (``record.steps``
+steps of whole episodes, with ``models/teachers/<env>_seed<N>.pt``). Every run writes
+``OUT/<env>/teacher<N>/<head>/budget<B>/rep<R>/result.json``; a run whose result exists is skipped,
+so rerunning the same command resumes. A run that fails is retried once, then listed in
+``OUT/failures.json`` with its error (never silently dropped); the sweep then exits non-zero.
+
+``local`` runs the runs in a process pool of ``--jobs`` workers; ``ray`` submits the same runs as
+Ray tasks (``ray.init(address=...)`` from ``--ray-address`` or ``RAY_ADDRESS``, else a local Ray
+instance), for a cluster. Ray is optional: ``pip install ray==2.60.0``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+import traceback
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
+from pathlib import Path
+
+import yaml
+
+from vkd_env.errors import VkdError
+
+DEFAULT_DISTILL = {"epochs": 20, "eval_every": 5, "eval_episodes": 100, "eval_seed": 1_000_000, "temperature": 2.0,
+                   "batch_size": 256, "lr": None, "backend": "fused", "threads": 1}
+
+
+@dataclass(frozen=True)
+class Run:
+    env: str
+    teacher_seed: int
+    head: str
+    budget: int | None
+    replica: int
+
+    def out(self, root: Path) -> Path:
+        return root / self.env / f"teacher{self.teacher_seed}" / self.head / f"budget{self.budget or 'full'}" / f"rep{self.replica}"
+
+
+def load_config(path: str | Path) -> dict:
+    path = Path(path)
+    if not path.is_file():
+        raise VkdError(f"sweep config {path} not found", "see configs/paper_main.yaml for the format")
+    try:
+        cfg = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as error:
+        raise VkdError(f"{path} is not valid YAML: {error}", "fix the file") from None
+    need = ("envs", "teacher_seeds", "heads", "out")
+    missing = [k for k in need if k not in (cfg or {})]
+    if missing:
+        raise VkdError(f"{path} lacks {', '.join(missing)}", "see configs/paper_main.yaml for the format")
+    cfg.setdefault("budgets", [None])
+    cfg.setdefault("replicas", [0])
+    cfg.setdefault("record", {"steps": 32_000, "seed": 0})
+    cfg.setdefault("bags", "bags/{env}_seed{teacher_seed}_kd")
+    cfg.setdefault("teachers", "models/teachers/{env}_seed{teacher_seed}.pt")
+    cfg["distill"] = {**DEFAULT_DISTILL, **(cfg.get("distill") or {})}
+    return cfg
+
+
+def grid(cfg: dict) -> list[Run]:
+    return [Run(e, int(t), h, None if b in (None, "full") else int(b), int(r))
+            for e in cfg["envs"] for t in cfg["teacher_seeds"] for h in cfg["heads"]
+            for b in cfg["budgets"] for r in cfg["replicas"]]
+
+
+def _root(cfg: dict) -> Path:
+    from vkd_policy.paths import repo_root
+
+    p = Path(cfg["out"])
+    return p if p.is_absolute() else repo_root() / p
+
+
+def _resolve(template: str, **kw) -> Path:
+    from vkd_policy.paths import repo_root
+
+    p = Path(template.format(**kw))
+    return p if p.is_absolute() else repo_root() / p
+
+
+def ensure_bags(cfg: dict) -> None:
+    """Record the KD bag of every (env, teacher seed) that does not exist yet."""
+    for env in cfg["envs"]:
+        for seed in cfg["teacher_seeds"]:
+            bag = _resolve(cfg["bags"], env=env, teacher_seed=seed)
+            if (bag / "metadata.yaml").is_file():
+                continue
+            if bag.exists():
+                raise VkdError(f"{bag} exists but is not a finished bag",
+                               f"repair it (`vkd bag repair {bag}`) or remove it, then rerun the sweep")
+            teacher = _resolve(cfg["teachers"], env=env, teacher_seed=seed)
+            cmd = [sys.executable, "-m", "vkd_train.cli", "record", "--teacher", str(teacher), "--env", env,
+                   "--steps", str(cfg["record"]["steps"]), "--seed", str(cfg["record"].get("seed", 0)),
+                   "--out", str(bag)]
+            print(f"[sweep] recording {bag} ({cfg['record']['steps']} steps)", flush=True)
+            if subprocess.call(cmd) != 0:
+                raise VkdError(f"recording {bag} failed", "see the recorder's message above")
+
+
+def run_one(run: Run, cfg: dict) -> dict:
+    """One distillation (in a worker process); returns a small status record."""
+    from vkd_train.distill import distill
+
+    out = run.out(_root(cfg))
+    if (out / "result.json").is_file():
+        return {"run": run.__dict__, "status": "skipped"}
+    d = cfg["distill"]
+    conf = {"bag": [str(_resolve(cfg["bags"], env=run.env, teacher_seed=run.teacher_seed))], "head": run.head,
+            "budget": run.budget, "seed": run.replica, "out": str(out), "teacher": None, **d}
+    start = time.perf_counter()
+    r = distill(conf, progress=False)
+    return {"run": run.__dict__, "status": "done", "selected": r["selected"], "seconds": time.perf_counter() - start}
+
+
+def _attempt(run: Run, cfg: dict) -> dict:
+    try:
+        return run_one(run, cfg)
+    except Exception as error:  # noqa: BLE001 - reported per run, retried once
+        return {"run": run.__dict__, "status": "failed", "error": f"{type(error).__name__}: {error}",
+                "traceback": traceback.format_exc()}
+
+
+def execute(runs: list[Run], cfg: dict, executor: str, jobs: int, ray_address: str | None = None):
+    """Yield each run's status as it finishes (failed runs get one retry)."""
+    if executor == "local":
+        with ProcessPoolExecutor(max_workers=max(1, jobs)) as pool:
+            pending = {pool.submit(_attempt, r, cfg): (r, 0) for r in runs}
+            while pending:
+                for fut in as_completed(list(pending)):
+                    run, tries = pending.pop(fut)
+                    status = fut.result()
+                    if status["status"] == "failed" and tries == 0:
+                        pending[pool.submit(_attempt, run, cfg)] = (run, 1)
+                        continue
+                    yield status
+                    break
+        return
+    try:
+        import ray
+    except ImportError:
+        raise VkdError("--executor ray needs Ray", "pip install ray==2.60.0 (or use --executor local)") from None
+    ray.init(address=ray_address or os.environ.get("RAY_ADDRESS"), ignore_reinit_error=True)
+    task = ray.remote(num_cpus=1)(_attempt)
+    pending = {task.remote(r, cfg): (r, 0) for r in runs}
+    while pending:
+        done, _ = ray.wait(list(pending), num_returns=1)
+        ref = done[0]
+        run, tries = pending.pop(ref)
+        status = ray.get(ref)
+        if status["status"] == "failed" and tries == 0:
+            pending[task.remote(run, cfg)] = (run, 1)
+            continue
+        yield status
+
+
+def run(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    cfg = load_config(args.config)
+    if getattr(args, "envs", None):
+        cfg["envs"] = [e for e in cfg["envs"] if e in args.envs]
+    if getattr(args, "teacher_seeds", None):
+        cfg["teacher_seeds"] = [t for t in cfg["teacher_seeds"] if t in args.teacher_seeds]
+    root = _root(cfg)
+    runs = grid(cfg)
+    todo = [r for r in runs if not (r.out(root) / "result.json").is_file()]
+    print(f"[sweep] {len(runs)} runs in {root}: {len(runs) - len(todo)} done, {len(todo)} to run "
+          f"({args.executor}, {args.jobs} jobs)", flush=True)
+    root.mkdir(parents=True, exist_ok=True)
+    (root / "sweep.yaml").write_text(yaml.safe_dump(cfg, sort_keys=False))
+    ensure_bags(cfg)
+    failures = []
+    start = time.perf_counter()
+    with tqdm(total=len(todo), desc="sweep", unit="run") as bar:
+        for status in execute(todo, cfg, args.executor, args.jobs, args.ray_address):
+            if status["status"] == "failed":
+                failures.append(status)
+                tqdm.write(f"[sweep] FAILED {status['run']}: {status['error']}")
+            else:
+                bar.set_postfix(last=f"{status['run']['head']}={status.get('selected', 0):.1f}")
+            bar.update(1)
+    wall = time.perf_counter() - start
+    log = root / "sweep_log.jsonl"
+    with open(log, "a") as f:
+        f.write(json.dumps({"finished": time.time(), "ran": len(todo), "failed": len(failures), "wall_s": wall,
+                            "executor": args.executor, "jobs": args.jobs}) + "\n")
+    (root / "failures.json").write_text(json.dumps(failures, indent=2))
+    if failures:
+        print(f"[sweep] {len(failures)} runs failed after a retry; see {root / 'failures.json'}", file=sys.stderr)
+        return 1
+    print(f"[sweep] all {len(runs)} runs have results in {root} ({wall / 60:.1f} min this time); "
+          f"tables: vkd report {root} --out DIR")
+    return 0

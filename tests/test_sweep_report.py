@@ -1,0 +1,55 @@
+"""Sweeps (resumable, failures reported, never dropped) and reports (tables, CIs, figures)."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+from models import make_models
+
+VKD = str(Path(sys.executable).parent / "vkd")
+
+
+@pytest.mark.slow
+def test_sweep_runs_the_grid_resumes_and_reports_failures_then_report_tables(tmp_path):
+    for seed in (0, 1):
+        home = make_models(tmp_path / f"home{seed}", env="acrobot", seed=seed)
+        (tmp_path / "teachers").mkdir(exist_ok=True)
+        (home / "models/teachers/acrobot_seed0.pt").rename(tmp_path / "teachers" / f"acrobot_seed{seed}.pt")
+    cfg = {"envs": ["acrobot"], "teacher_seeds": [0, 1], "heads": ["d8", "angle"], "budgets": ["full", 150],
+           "replicas": [0], "teachers": str(tmp_path / "teachers/{env}_seed{teacher_seed}.pt"),
+           "bags": str(tmp_path / "bags/{env}_seed{teacher_seed}"), "record": {"steps": 200, "seed": 0},
+           "distill": {"epochs": 2, "eval_every": 1, "eval_episodes": 2}, "out": str(tmp_path / "results")}
+    conf = tmp_path / "sweep.yaml"
+    conf.write_text(yaml.safe_dump(cfg))
+    done = subprocess.run([VKD, "sweep", str(conf), "--jobs", "2"], capture_output=True, text=True, timeout=900)
+    assert done.returncode == 0, done.stdout + done.stderr
+    results = sorted((tmp_path / "results").rglob("result.json"))
+    assert len(results) == 2 * 2 * 2
+    again = subprocess.run([VKD, "sweep", str(conf)], capture_output=True, text=True, timeout=300)
+    assert again.returncode == 0 and "8 done, 0 to run" in again.stdout
+    # a broken bag: its runs fail, are retried once, and are listed, and the sweep says so
+    bag = tmp_path / "bags/acrobot_seed1"
+    mcap = next(bag.glob("*.mcap"))
+    mcap.write_bytes(b"\x89MCAP0\r\n" + b"\x00" * 64)
+    for r in (tmp_path / "results/acrobot/teacher1").rglob("result.json"):
+        r.unlink()
+    broken = subprocess.run([VKD, "sweep", str(conf), "--jobs", "2"], capture_output=True, text=True, timeout=600)
+    assert broken.returncode == 1 and "failed after a retry" in broken.stderr
+    failures = json.loads((tmp_path / "results/failures.json").read_text())
+    assert len(failures) == 4 and all(f["run"]["teacher_seed"] == 1 for f in failures)
+    # the report of what exists
+    out = tmp_path / "report"
+    rep = subprocess.run([VKD, "report", str(tmp_path / "results"), "--out", str(out)], capture_output=True, text=True,
+                         timeout=300)
+    assert rep.returncode == 0, rep.stderr
+    t2 = (out / "table2.md").read_text()
+    assert "Acrobot Pixels" in t2 and "Angle VQC (8Q)" in t2 and "Classical (D8)" in t2
+    t3 = (out / "table3.md").read_text()
+    assert "| 4875 |" in t3 and "| 4163 |" in t3
+    assert (out / "budget.png").stat().st_size > 10_000 and (out / "tradeoff.png").stat().st_size > 10_000
+    assert (out / "table2.csv").read_text().startswith("env,head,n,selected_mean")

@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
-# Trains the shipped teachers (staged route, CPU) one seed after another for one env, in the
-# background-friendly way: resumable (rerun continues), logs under runs/teachers/, and each
-# finished teacher is copied to models/teachers/<env>_seed<N>.pt.
+# Trains the shipped teachers (staged route, CPU), one seed after another for one env:
+# resumable (a rerun continues from the work files), logs under runs/teachers/, each finished
+# teacher copied to models/teachers/<env>_seed<N>.pt with its training log. Several chains may run
+# at once (e.g. seeds "1 2" and "4 3"): a seed being trained by one is skipped by the others.
 #   tools/train_teachers.sh cartpole 0 1 2 3 4
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -9,11 +10,15 @@ env="$1"; shift
 source .venv/bin/activate
 mkdir -p runs/teachers models/teachers
 for seed in "$@"; do
-  out="runs/teachers/${env}_seed${seed}.pt"
-  if [ ! -f "models/teachers/${env}_seed${seed}.pt" ]; then
-    if [ ! -f "$out" ]; then
-      vkd teacher --env "$env" --seed "$seed" --route staged --out "$out" --threads 1 >> "runs/teachers/${env}_seed${seed}.log" 2>&1
-    fi
-    cp "$out" "models/teachers/${env}_seed${seed}.pt"
+  name="${env}_seed${seed}"
+  [ -f "models/teachers/${name}.pt" ] && continue
+  mkdir "runs/teachers/${name}.lock" 2>/dev/null || { echo "skip ${name}: another chain trains it"; continue; }
+  trap 'rmdir "runs/teachers/${name}.lock" 2>/dev/null || true' EXIT
+  if [ ! -f "runs/teachers/${name}.pt" ]; then
+    vkd teacher --env "$env" --seed "$seed" --route staged --out "runs/teachers/${name}.pt" --threads 1 \
+      >> "runs/teachers/${name}.log" 2>&1
   fi
+  cp "runs/teachers/${name}.pt" "models/teachers/${name}.pt"
+  cp "runs/teachers/${name}.pt.work/log.jsonl" "models/teachers/${name}.train.jsonl"
+  rmdir "runs/teachers/${name}.lock"
 done

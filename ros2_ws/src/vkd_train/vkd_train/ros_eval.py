@@ -1,0 +1,123 @@
+"""Evaluation over ROS 2: ``env_node`` + ``head_node`` as real processes in lockstep.
+
+:func:`evaluate_over_ros` starts both with ``ros2 run`` on a private DDS domain, collects the
+episode results the env publishes on ``/vkd/episode``, and stops both. With the same policy, env
+and seeds it gives the same episode returns as :func:`vkd_train.evaluation.evaluate` in-process
+(tested): episode k is seeded ``seed + k`` in both.
+"""
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+from vkd_env.errors import VkdError
+
+
+def _ros2() -> str:
+    from vkd_train.record import ros2_command
+
+    return ros2_command()
+
+
+class RosLoop:
+    """env_node + head_node processes and an rclpy listener for episode results and diagnostics."""
+
+    def __init__(self, env: str, head: str, teacher: str | Path, head_checkpoint: str | Path | None = None,
+                 seed: int = 0, episodes: int = 0, domain: int | None = None, backend: str = "fused"):
+        import rclpy
+        from diagnostic_msgs.msg import DiagnosticArray
+        from rclpy.node import Node
+
+        from vkd_env.env_node import EPISODE_QOS, EPISODE_TOPIC
+
+        self.domain = domain if domain is not None else 120 + os.getpid() % 100
+        self.env = dict(os.environ, ROS_DOMAIN_ID=str(self.domain), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
+        head_args = ["-p", f"head:={head}", "-p", f"env:={env}", "-p", f"teacher_checkpoint:={teacher}",
+                     "-p", f"backend:={backend}"]
+        if head_checkpoint:
+            head_args += ["-p", f"head_checkpoint:={head_checkpoint}"]
+        self.head_cmd = [_ros2(), "run", "vkd_policy", "head_node", "--ros-args", *head_args]
+        self.env_cmd = [_ros2(), "run", "vkd_env", "env_node", "--ros-args", "-p", f"env:={env}",
+                        "-p", f"seed:={seed}", "-p", f"episodes:={episodes}"]
+        self.head = self.start_head()
+        self.env_proc = subprocess.Popen(self.env_cmd, env=self.env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        self.context = rclpy.Context()
+        rclpy.init(context=self.context, domain_id=self.domain)
+        self.node = Node("vkd_ros_eval", context=self.context)
+        self.executor = rclpy.executors.SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        self.episodes: list[dict] = []
+        self.diagnostics: dict[str, dict] = {}
+        self.node.create_subscription(DiagnosticArray, EPISODE_TOPIC, self._on_episode, EPISODE_QOS)
+        self.node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, 10)
+
+    def start_head(self) -> subprocess.Popen:
+        return subprocess.Popen(self.head_cmd, env=self.env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+
+    def _on_episode(self, msg) -> None:
+        for s in msg.status:
+            self.episodes.append({kv.key: kv.value for kv in s.values})
+
+    def _on_diag(self, msg) -> None:
+        for s in msg.status:
+            self.diagnostics[s.name] = {kv.key: kv.value for kv in s.values} | {"_message": s.message}
+
+    def spin_until(self, predicate, timeout: float, what: str) -> None:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            if predicate():
+                return
+            self.executor.spin_once(timeout_sec=0.05)
+            for name, p in (("env_node", self.env_proc), ("head_node", self.head)):
+                if p.poll() not in (None, 0):
+                    raise VkdError(f"{name} exited with code {p.returncode}: {p.stderr.read()[-800:]}")
+        raise VkdError(f"timed out after {timeout:.0f} s waiting for {what}")
+
+    def close(self) -> None:
+        for p in (self.env_proc, self.head):
+            if p.poll() is None:
+                p.send_signal(signal.SIGINT)
+        for p in (self.env_proc, self.head):
+            try:
+                p.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                p.kill()
+        self.executor.shutdown()
+        self.node.destroy_node()
+        import rclpy
+
+        rclpy.shutdown(context=self.context)
+
+
+def evaluate_over_ros(env: str, head: str, teacher, head_checkpoint=None, episodes: int = 5, seed: int = 0,
+                      timeout: float = 600.0, progress: bool = False, backend: str = "fused") -> dict:
+    loop = RosLoop(env, head, teacher, head_checkpoint, seed=seed, episodes=episodes, backend=backend)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=episodes, desc=f"over ROS: {head}", unit="ep", leave=False)
+    try:
+        start = time.monotonic()
+        seen = 0
+
+        def done():
+            nonlocal seen
+            if bar is not None and len(loop.episodes) > seen:
+                bar.update(len(loop.episodes) - seen)
+                seen = len(loop.episodes)
+            return len(loop.episodes) >= episodes
+
+        loop.spin_until(done, timeout, f"{episodes} episodes")
+        wall = time.monotonic() - start
+    finally:
+        if bar is not None:
+            bar.close()
+        loop.close()
+    returns = [float(e["return"]) for e in sorted(loop.episodes, key=lambda e: int(e["episode"]))]
+    steps = sum(int(e["length"]) for e in loop.episodes)
+    return {"returns": returns, "mean": sum(returns) / len(returns), "steps": steps, "wall_s": wall,
+            "steps_per_s": steps / wall}

@@ -175,6 +175,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("demo", help="the whole pipeline at small scale (what `make demo` runs)")
     _seed(p)
+    p.add_argument("--env", choices=ENVS, default="cartpole")
+    p.add_argument("--teacher", default=None, help="teacher checkpoint (default: the shipped seed-0 teacher)")
+    p.add_argument("--episodes", type=int, default=6, help="teacher episodes to record")
+    p.add_argument("--epochs", type=int, default=10, help="distillation epochs per head")
+    p.add_argument("--deploy-episodes", type=int, default=5, help="episodes per deployed policy over ROS 2")
+    p.add_argument("--out", default=None, help="output folder (default runs/demo/<timestamp>)")
     p.set_defaults(func=_target("vkd_train.demo:run"))
     return parser
 

@@ -1,68 +1,100 @@
-"""``vkd demo``: the staged pipeline at small scale, as far as the project reaches today.
+"""``vkd demo`` (what ``make demo`` runs): the staged pipeline at small scale, over real ROS 2.
 
-What exists runs for real (env_node served over ROS 2 in lockstep, driven by a client
-process, and the fast renderer against the reference); what does not is named plainly.
+1. record episodes of a shipped teacher into a KD bag (``recorder`` + ``env_node``, lockstep);
+2. distil an Angle VQC head and a Classical D8 control from the bag;
+3. deploy the teacher and each student with ``env_node`` + ``head_node`` and play episodes;
+4. print a table (returns over ROS, head parameters, training time) and write a plot.
+
+Everything goes to ``runs/demo/<timestamp>/`` (``--out`` to choose); nothing in the repository changes.
 """
 from __future__ import annotations
 
 import argparse
-import os
-import shutil
-import subprocess
-import sys
+import json
 import time
+from pathlib import Path
 
-STILL_MISSING = [
-    ("teacher", "a shipped teacher checkpoint (models/teachers/)", "issue #5"),
-    ("record", "record teacher episodes into an MCAP bag over ROS 2", "issue #6"),
-    ("distill", "distil an Angle VQC head and a Classical D8 control", "issue #7"),
-    ("deploy", "deploy each with env_node + head_node and compare returns", "issue #8"),
-]
+from vkd_env.errors import VkdError
 
-DRIVER = r"""
-import sys, time, numpy as np, rclpy
-from rclpy.node import Node
-from sensor_msgs.msg import Image, Joy
-from diagnostic_msgs.msg import DiagnosticArray
-from vkd_env.env_node import OBS_QOS, ACTION_QOS, EPISODE_QOS
-rclpy.init()
-node = Node("vkd_demo_driver")
-rng = np.random.default_rng(int(sys.argv[1]))
-pub = node.create_publisher(Joy, "/vkd/action", ACTION_QOS)
-results = []
-def on_obs(msg):
-    a = Joy(); a.header.stamp = msg.header.stamp; a.buttons = [int(rng.integers(2))]; pub.publish(a)
-def on_episode(msg):
-    kv = {k.key: k.value for k in msg.status[0].values}; results.append(kv)
-    print(f"  episode {kv['episode']}: return {kv['return']} (seed {kv['seed']})", flush=True)
-node.create_subscription(Image, "/vkd/observation", on_obs, OBS_QOS)
-node.create_subscription(DiagnosticArray, "/vkd/episode", on_episode, EPISODE_QOS)
-end = time.monotonic() + 60
-while len(results) < int(sys.argv[2]) and time.monotonic() < end:
-    rclpy.spin_once(node, timeout_sec=0.1)
-sys.exit(0 if len(results) == int(sys.argv[2]) else 1)
-"""
+
+def _step(n: int, total: int, text: str) -> None:
+    print(f"\n[{n}/{total}] {text}", flush=True)
+
+
+def plot(rows: list[dict], path: Path, env: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.5, 3.8))
+    names = [r["name"] for r in rows]
+    means = [r["mean"] for r in rows]
+    ax.bar(names, means, color=["#777777", "#3b7dd8", "#d8743b"][: len(rows)])
+    for i, r in enumerate(rows):
+        ax.scatter([i] * len(r["returns"]), r["returns"], color="black", s=12, zorder=3)
+    threshold = {"cartpole": 475, "acrobot": -100}[env]
+    ax.axhline(threshold, ls="--", color="grey", lw=1, label=f"solved ({threshold})")
+    ax.set_ylabel("episode return over ROS 2")
+    ax.set_title(f"vkd demo: teacher vs distilled students ({env})")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
 
 
 def run(args: argparse.Namespace) -> int:
-    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
-    env.setdefault("ROS_DOMAIN_ID", str(100 + os.getpid() % 100))
-    ros2 = shutil.which("ros2") or os.path.join(os.path.dirname(sys.executable), "ros2")
-    print("[1/2] env_node over ROS 2 (lockstep), driven by a random policy in another process:")
-    start = time.monotonic()
-    node = subprocess.Popen([ros2, "run", "vkd_env", "env_node", "--ros-args", "-p", "env:=cartpole",
-                             "-p", f"seed:={args.seed}", "-p", "episodes:=3"], env=env,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    driver = subprocess.run([sys.executable, "-c", DRIVER, str(args.seed), "3"], env=env, timeout=120)
-    node.wait(timeout=30)
-    ok = driver.returncode == 0 and node.returncode == 0
-    print(f"  {'ok' if ok else 'FAILED'} in {time.monotonic() - start:.1f} s")
-    print("[2/2] fast renderer vs gymnasium's reference:")
-    from vkd_train.bench_render import measure
+    from vkd_policy import count_parameters, make_head
+    from vkd_policy.paths import default_teacher_path
+    from vkd_train.distill import distill
+    from vkd_train.ros_eval import evaluate_over_ros
 
-    for r in measure(300, args.seed):
-        print(f"  {r['env']:9s} {r['fast_fps']:8.0f} frames/s vs {r['reference_fps']:5.0f} ({r['ratio']:.0f}x)")
-    print("Still missing, so not run:")
-    for name, what, issue in STILL_MISSING:
-        print(f"  - {name:8s} {what}  [{issue}]")
-    return 0 if ok else 1
+    env = args.env
+    teacher = Path(args.teacher) if args.teacher else default_teacher_path(env, 0)
+    if not teacher.is_file():
+        raise VkdError(f"no shipped teacher at {teacher}",
+                       f"train one: vkd teacher --env {env} --seed 0 --route staged --out {teacher}")
+    out = Path(args.out) if args.out else Path("runs/demo") / time.strftime("%Y%m%d-%H%M%S")
+    out.mkdir(parents=True, exist_ok=True)
+    bag = out / "bag"
+    t0 = time.monotonic()
+    total = 4
+    _step(1, total, f"record {args.episodes} teacher episodes over ROS 2 into {bag}")
+    import subprocess
+    import sys
+
+    rec = subprocess.call([sys.executable, "-m", "vkd_train.cli", "record", "--teacher", str(teacher), "--env", env,
+                           "--episodes", str(args.episodes), "--seed", str(args.seed), "--out", str(bag)])
+    if rec != 0:
+        raise VkdError("recording failed", "see the recorder's message above")
+    _step(2, total, "distil an Angle VQC head and a Classical D8 control from the bag")
+    results = {}
+    for head in ("angle", "d8"):
+        cfg = {"bag": [str(bag)], "head": head, "budget": None, "temperature": 2.0, "epochs": args.epochs,
+               "batch_size": 256, "lr": None, "seed": args.seed, "eval_every": args.epochs, "eval_episodes": 10,
+               "eval_seed": 1_000_000, "backend": "fused", "out": str(out / head), "teacher": str(teacher), "threads": 1}
+        results[head] = distill(cfg)
+        r = results[head]
+        print(f"  {head}: in-process check {r['final']:.1f} after {r['train_seconds']:.1f} s of training", flush=True)
+    _step(3, total, f"deploy teacher, Angle and D8 with env_node + head_node, {args.deploy_episodes} episodes each")
+    rows = []
+    n_actions = 2 if env == "cartpole" else 3
+    for name, head, ckpt in (("teacher", "teacher", None), ("Angle VQC (8Q)", "angle", out / "angle" / "final.pt"),
+                             ("Classical (D8)", "d8", out / "d8" / "final.pt")):
+        r = evaluate_over_ros(env, head, teacher, ckpt, episodes=args.deploy_episodes, seed=args.seed + 500,
+                              progress=True)
+        params = count_parameters(make_head(head, n_actions)) if head != "teacher" else 512 * n_actions + n_actions
+        rows.append({"name": name, "head": head, "mean": r["mean"], "returns": r["returns"], "params": params,
+                     "train_s": results[head]["train_seconds"] if head in results else None,
+                     "steps_per_s": r["steps_per_s"]})
+        print(f"  {name}: {r['mean']:.1f} ({r['steps_per_s']:.0f} lockstep steps/s)", flush=True)
+    _step(4, total, "summary")
+    print(f"\n{'policy':18s} {'return over ROS':>16s} {'head params':>12s} {'training':>10s}")
+    for r in rows:
+        train = "—" if r["train_s"] is None else f"{r['train_s']:.1f} s"
+        print(f"{r['name']:18s} {r['mean']:16.1f} {r['params']:12d} {train:>10s}")
+    plot(rows, out / "demo.png", env)
+    (out / "demo.json").write_text(json.dumps(rows, indent=2))
+    print(f"\nplot: {out / 'demo.png'}; details: {out}/ (bag, heads, result.json); "
+          f"{time.monotonic() - t0:.0f} s in all")
+    return 0

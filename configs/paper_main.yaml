@@ -8,6 +8,6 @@ budgets: [full]          # every recorded step of the teacher's bag
 replicas: [0]            # distillation seeds per (teacher, head)
 teachers: models/teachers/{env}_seed{teacher_seed}.pt
 bags: bags/{env}_seed{teacher_seed}_kd
-record: {steps: 32000, seed: 0}
-distill: {epochs: 20, eval_every: 5, eval_episodes: 100, eval_seed: 1000000, temperature: 2.0, batch_size: 256}
+record: {steps: 24000, seed: 0}
+distill: {epochs: 20, eval_every: 10, eval_episodes: 100, eval_seed: 1000000, temperature: 2.0, batch_size: 256}
 out: runs/paper

@@ -7,10 +7,12 @@ Topic contract (README "Topic contract" has the table):
   stack (oldest first), i.e. ``data`` is the uint8 [84, 84, 4] transpose of the env's
   [4, 84, 84]. ``header.stamp`` is the step's stamp (unique, strictly increasing);
   ``header.frame_id`` is ``vkd/<env>/<episode>/<t>``. Reliable, transient-local, depth 1:
-  a policy that (re)starts late still receives the observation it has to answer.
+  a policy that (re)starts late still receives the observation it has to answer. If no action
+  comes within ``resend_s`` the observation is published again (same stamp); the wait is reported
+  as a pause (log, ``/diagnostics``), and a second answer to an applied step counts as a duplicate.
 * ``/vkd/action`` (``sensor_msgs/Joy``, subscribed): ``buttons[0]`` is the action,
   ``axes`` may carry the logits; ``header.stamp`` must equal the observation's stamp.
-  Reliable, volatile, depth 10.
+  Reliable, volatile, keep all.
 * ``/vkd/transition`` (``sensor_msgs/JointState``, published): what one step's action led to,
   stamped with that step's (the answered observation's) stamp: ``name`` = [reward, terminated,
   truncated, episode, t], ``position`` = their values (t counts from 0 within the episode).
@@ -31,6 +33,7 @@ from __future__ import annotations
 
 import sys
 import time
+from collections import deque
 
 import numpy as np
 import rclpy
@@ -50,7 +53,11 @@ TRANSITION_TOPIC = "/vkd/transition"
 TRANSITION_FIELDS = ["reward", "terminated", "truncated", "episode", "t"]
 OBS_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST,
                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
-ACTION_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
+# Readers keep everything (KEEP_ALL): a burst of junk on a topic can neither push out the one real
+# message nor be lost uncounted. Pacing still comes from the lockstep, not from queue depth.
+ACTION_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_ALL)
+OBS_SUB_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_ALL,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
 EPISODE_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
 
 
@@ -100,6 +107,9 @@ class EnvNode(Node):
         self.declare_parameter("rate_hz", 50.0, ParameterDescriptor(
             description="step rate in realtime mode", floating_point_range=[FloatingPointRange(from_value=0.1, to_value=10000.0)], **ro))
         self.declare_parameter("renderer", "fast", ParameterDescriptor(description="fast|gymnasium", **ro))
+        self.declare_parameter("resend_s", 1.0, ParameterDescriptor(
+            description="lockstep: publish the pending observation again after this long without its action "
+                        "(a policy that lost it answers then); a wait this long is reported as a pause", **ro))
         p = {n: self.get_parameter(n).value for n in ("env", "seed", "episodes", "mode", "rate_hz", "renderer")}
         if p["env"] not in ENV_IDS or p["mode"] not in ("lockstep", "realtime") or p["renderer"] not in ("fast", "gymnasium"):
             raise SystemExit(f"env_node: bad parameters {p}: env cartpole|acrobot, mode lockstep|realtime, renderer fast|gymnasium")
@@ -114,7 +124,12 @@ class EnvNode(Node):
         self.create_subscription(Joy, ACTION_TOPIC, self._on_action, ACTION_QOS)
         self.create_service(Trigger, RESET_SERVICE, self._on_reset)
 
-        self.counts = {"steps": 0, "episodes": 0, "stale": 0, "out_of_range": 0, "malformed": 0, "missed_deadlines": 0}
+        self.counts = {"steps": 0, "episodes": 0, "stale": 0, "duplicate": 0, "out_of_range": 0, "malformed": 0,
+                       "missed_deadlines": 0, "resent": 0, "pauses": 0}
+        self.resend_s = float(self.get_parameter("resend_s").value)
+        self.longest_pause_s = 0.0
+        self.waits_ms: deque[float] = deque(maxlen=2000)
+        self._applied = None  # stamp of the last step applied (a second answer to it is a duplicate)
         self._warned: set[str] = set()
         self.wait_s = 0.0
         self._last_stamp = 0
@@ -128,6 +143,7 @@ class EnvNode(Node):
             self._next_tick = time.monotonic() + self.period
             self.create_timer(self.period, self._on_tick)
         self.create_timer(1.0, self._publish_diagnostics)
+        self.create_timer(min(0.25, self.resend_s / 2), self._on_watchdog)
         self.get_logger().info(f"serving {ENV_IDS[self.env_name]} in {self.mode} mode, seed {self.seed}, "
                                f"episodes {self.episodes or 'forever'}")
 
@@ -145,12 +161,33 @@ class EnvNode(Node):
 
     def _publish_obs(self, obs: np.ndarray) -> None:
         self.pending = self._new_stamp()
-        self.published_at = time.monotonic()
-        self.obs_pub.publish(observation_to_image(obs, self.pending, f"vkd/{self.env_name}/{self.episode}/{self.t}"))
+        self.published_at = self.sent_at = time.monotonic()
+        self.pending_msg = observation_to_image(obs, self.pending, f"vkd/{self.env_name}/{self.episode}/{self.t}")
+        self.obs_pub.publish(self.pending_msg)
+
+    def _on_watchdog(self) -> None:
+        """Lockstep: resend the pending observation to a policy that lost it, and report the pause."""
+        if self.done or self.mode != "lockstep" or self.pending is None:
+            return
+        now = time.monotonic()
+        if now - self.sent_at >= self.resend_s:
+            self.counts["resent"] += 1
+            self.sent_at = now
+            if self.counts["resent"] == 1 or self.counts["resent"] % 10 == 0:
+                self.get_logger().warning(f"no action for observation {self.pending} after {now - self.published_at:.1f} s; "
+                                          "waiting (is a policy running?), observation sent again")
+            self.obs_pub.publish(self.pending_msg)
 
     def _step(self, action: int) -> None:
-        self.wait_s += time.monotonic() - self.published_at
+        waited = time.monotonic() - self.published_at
+        self.wait_s += waited
+        self.waits_ms.append(1000 * waited)
+        if self.mode == "lockstep" and waited >= self.resend_s:
+            self.counts["pauses"] += 1
+            self.longest_pause_s = max(self.longest_pause_s, waited)
+            self.get_logger().warning(f"resumed after a {waited:.1f} s pause waiting for the action of step {self.t}")
         step_stamp = self.pending
+        self._applied = step_stamp
         obs, reward, terminated, truncated, _ = self.env.step(action)
         truncated = truncated or self.t + 1 >= MAX_STEPS
         tr = JointState(name=TRANSITION_FIELDS,
@@ -211,6 +248,8 @@ class EnvNode(Node):
             self.held_action = action
             return
         if stamp != self.pending:
+            if stamp == self._applied:
+                self.counts["duplicate"] += 1  # e.g. a second answer to a resent observation (also stale)
             self._reject("stale", f"stamp {stamp} does not answer the pending observation {self.pending}")
             return
         self._step(action)
@@ -236,8 +275,11 @@ class EnvNode(Node):
         now = time.monotonic()
         rate = (self.counts["steps"] - self._diag_steps) / max(now - self._diag_t, 1e-9)
         self._diag_t, self._diag_steps = now, self.counts["steps"]
+        waits = np.array(self.waits_ms) if self.waits_ms else np.zeros(1)
         values = {"steps_per_s": f"{rate:.1f}", "wait_for_action_s": f"{self.wait_s:.3f}",
                   "mean_wait_ms": f"{1000 * self.wait_s / max(self.counts['steps'], 1):.3f}",
+                  "wait_p50_ms": f"{np.percentile(waits, 50):.3f}", "wait_p99_ms": f"{np.percentile(waits, 99):.3f}",
+                  "longest_pause_s": f"{self.longest_pause_s:.2f}",
                   **{k: str(v) for k, v in self.counts.items()}, "mode": self.mode, "env": ENV_IDS[self.env_name]}
         rejected = self.counts["stale"] + self.counts["out_of_range"] + self.counts["malformed"]
         status = DiagnosticStatus(level=DiagnosticStatus.WARN if rejected else DiagnosticStatus.OK, name="vkd/env_node",

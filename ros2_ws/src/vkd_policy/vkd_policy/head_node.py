@@ -36,7 +36,7 @@ from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.node import Node
 from sensor_msgs.msg import Image, Joy
 
-from vkd_env.env_node import ACTION_QOS, ACTION_TOPIC, OBS_QOS, OBS_TOPIC, image_to_observation
+from vkd_env.env_node import ACTION_QOS, ACTION_TOPIC, OBS_SUB_QOS, OBS_TOPIC, image_to_observation
 from vkd_env.envs import ENV_IDS
 from vkd_env.errors import VkdError
 from vkd_env.spin import spin_until
@@ -105,7 +105,7 @@ class HeadNode(Node):
         self.latency_ms: deque[float] = deque(maxlen=1000)
         self._action_pub = self.create_publisher(Joy, ACTION_TOPIC, ACTION_QOS)
         self._diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
-        self.create_subscription(Image, OBS_TOPIC, self._on_observation, OBS_QOS)
+        self.create_subscription(Image, OBS_TOPIC, self._on_observation, OBS_SUB_QOS)
         self._configure(self._config())
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.create_timer(1.0, self._publish_diagnostics)

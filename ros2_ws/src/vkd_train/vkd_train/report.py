@@ -137,7 +137,10 @@ def figures(rows: list[dict], t2: list[dict], out: Path) -> list[str]:
     import matplotlib.pyplot as plt
 
     made = []
-    budgets = [r for r in rows if r["budget"] is not None]
+    budget_heads = {r["head"] for r in rows if r["budget"] is not None}
+    # the budget curves: every reduced budget, and the full-budget runs at their dataset size
+    budgets = [r if r["budget"] is not None else {**r, "budget": r["dataset"]["steps"]}
+               for r in rows if r["head"] in budget_heads]
     if budgets:
         fig, axes = plt.subplots(1, 2, figsize=(11, 4))
         for ax, env in zip(axes, ("cartpole", "acrobot")):
@@ -145,7 +148,7 @@ def figures(rows: list[dict], t2: list[dict], out: Path) -> list[str]:
                 pts = defaultdict(list)
                 for r in budgets:
                     if r["env"] == env and r["head"] == head:
-                        pts[r["budget"]].append(r["selected"])
+                        pts[round(r["budget"], -3)].append(r["selected"])
                 if pts:
                     xs = sorted(pts)
                     ax.errorbar([x / 1000 for x in xs], [np.mean(pts[x]) for x in xs], yerr=[np.std(pts[x]) for x in xs],

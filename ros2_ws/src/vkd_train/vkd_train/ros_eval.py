@@ -43,7 +43,7 @@ class RosLoop:
         self.env_cmd = [_ros2(), "run", "vkd_env", "env_node", "--ros-args", "-p", f"env:={env}",
                         "-p", f"seed:={seed}", "-p", f"episodes:={episodes}"]
         self.head = self.start_head()
-        self.env_proc = subprocess.Popen(self.env_cmd, env=self.env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        self.env_proc = self.start_env()
         self.context = rclpy.Context()
         rclpy.init(context=self.context, domain_id=self.domain)
         self.node = Node("vkd_ros_eval", context=self.context)
@@ -55,7 +55,20 @@ class RosLoop:
         self.node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, 10)
 
     def start_head(self) -> subprocess.Popen:
-        return subprocess.Popen(self.head_cmd, env=self.env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        return subprocess.Popen(self.head_cmd, env=self.env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                                start_new_session=True)
+
+    def start_env(self) -> subprocess.Popen:
+        return subprocess.Popen(self.env_cmd, env=self.env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                                start_new_session=True)
+
+    @staticmethod
+    def kill(proc: subprocess.Popen, sig: int = signal.SIGKILL) -> None:
+        """Signal a node's whole process group (``ros2 run`` and the node it started)."""
+        try:
+            os.killpg(proc.pid, sig)
+        except ProcessLookupError:
+            pass
 
     def _on_episode(self, msg) -> None:
         for s in msg.status:
@@ -84,7 +97,7 @@ class RosLoop:
             try:
                 p.wait(timeout=15)
             except subprocess.TimeoutExpired:
-                p.kill()
+                self.kill(p)
         self.executor.shutdown()
         self.node.destroy_node()
         import rclpy

@@ -13,7 +13,7 @@ import pytest
 from sensor_msgs.msg import Image, JointState, Joy
 
 from models import make_models
-from vkd_env.env_node import ACTION_QOS, EPISODE_QOS, stamp_to_ns
+from vkd_env.env_node import ACTION_QOS, EPISODE_SUB_QOS, stamp_to_ns
 from vkd_policy import load_policy
 from vkd_train.evaluation import evaluate
 from vkd_train.ros_eval import RosLoop
@@ -31,7 +31,7 @@ class Watch:
         loop.node.create_subscription(Joy, "/vkd/action", lambda m: self.actions.append(
             (stamp_to_ns(m.header.stamp), m.header.frame_id)), ACTION_QOS)
         loop.node.create_subscription(JointState, "/vkd/transition", lambda m: self.transitions.append(
-            (stamp_to_ns(m.header.stamp), int(m.position[3]), int(m.position[4]))), EPISODE_QOS)
+            (stamp_to_ns(m.header.stamp), int(m.position[3]), int(m.position[4]))), EPISODE_SUB_QOS)
 
     def steps(self) -> int:
         return len(self.transitions)

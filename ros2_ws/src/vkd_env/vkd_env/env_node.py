@@ -16,10 +16,10 @@ Topic contract (README "Topic contract" has the table):
 * ``/vkd/transition`` (``sensor_msgs/JointState``, published): what one step's action led to,
   stamped with that step's (the answered observation's) stamp: ``name`` = [reward, terminated,
   truncated, episode, t], ``position`` = their values (t counts from 0 within the episode).
-  Reliable, depth 100.
+  Reliable, depth 1000.
 * ``/vkd/episode`` (``diagnostic_msgs/DiagnosticArray``, published): one status per
   finished episode with keys return, length, terminated, truncated, seed, episode;
-  stamped with the episode's last step. Reliable, depth 100.
+  stamped with the episode's last step. Reliable, depth 1000.
 * ``/vkd/reset`` (``std_srvs/Trigger``): abandon the episode (reported with aborted=true)
   and start the next one.
 * ``/diagnostics``: steps/s, time spent waiting for actions, rejected actions by kind.
@@ -58,7 +58,10 @@ OBS_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, history=Hi
 ACTION_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_ALL)
 OBS_SUB_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_ALL,
                          durability=DurabilityPolicy.TRANSIENT_LOCAL)
-EPISODE_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
+# step results: a deep writer history, so an observer (recorder, monitor) lagging by a few seconds
+# still gets every transition; readers keep all
+EPISODE_QOS = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
+EPISODE_SUB_QOS = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_ALL)
 
 
 def stamp_to_ns(stamp: Time) -> int:

@@ -27,7 +27,7 @@ from rclpy.node import Node
 from rclpy.serialization import serialize_message
 from sensor_msgs.msg import Image, JointState, Joy
 
-from vkd_env.env_node import (ACTION_QOS, ACTION_TOPIC, EPISODE_QOS, EPISODE_TOPIC, OBS_QOS, OBS_TOPIC,
+from vkd_env.env_node import (ACTION_QOS, ACTION_TOPIC, EPISODE_SUB_QOS, EPISODE_TOPIC, OBS_SUB_QOS, OBS_TOPIC,
                               TRANSITION_TOPIC, image_to_observation, stamp_to_ns)
 from vkd_env.errors import VkdError
 from vkd_env.spin import spin_until
@@ -67,9 +67,9 @@ class RecorderNode(Node):
         self.finished = False
         self.stop_after: int | None = None  # stamp of the last step to record
         self.action_pub = self.create_publisher(Joy, ACTION_TOPIC, ACTION_QOS)
-        self.create_subscription(Image, OBS_TOPIC, self._on_observation, OBS_QOS)
-        self.create_subscription(JointState, TRANSITION_TOPIC, self._on_transition, EPISODE_QOS)
-        self.create_subscription(DiagnosticArray, EPISODE_TOPIC, self._on_episode, EPISODE_QOS)
+        self.create_subscription(Image, OBS_TOPIC, self._on_observation, OBS_SUB_QOS)
+        self.create_subscription(JointState, TRANSITION_TOPIC, self._on_transition, EPISODE_SUB_QOS)
+        self.create_subscription(DiagnosticArray, EPISODE_TOPIC, self._on_episode, EPISODE_SUB_QOS)
         self.get_logger().info(f"recording {teacher} into {out} ({self.episodes or 'until stopped'} episodes)")
 
     def _on_observation(self, msg: Image) -> None:

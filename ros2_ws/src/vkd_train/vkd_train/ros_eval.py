@@ -31,7 +31,7 @@ class RosLoop:
         from diagnostic_msgs.msg import DiagnosticArray
         from rclpy.node import Node
 
-        from vkd_env.env_node import EPISODE_QOS, EPISODE_TOPIC
+        from vkd_env.env_node import EPISODE_SUB_QOS, EPISODE_TOPIC
 
         self.domain = domain if domain is not None else 120 + os.getpid() % 100
         self.env = dict(os.environ, ROS_DOMAIN_ID=str(self.domain), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
@@ -51,7 +51,7 @@ class RosLoop:
         self.executor.add_node(self.node)
         self.episodes: list[dict] = []
         self.diagnostics: dict[str, dict] = {}
-        self.node.create_subscription(DiagnosticArray, EPISODE_TOPIC, self._on_episode, EPISODE_QOS)
+        self.node.create_subscription(DiagnosticArray, EPISODE_TOPIC, self._on_episode, EPISODE_SUB_QOS)
         self.node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, 10)
 
     def start_head(self) -> subprocess.Popen:

@@ -14,6 +14,16 @@ def test_help_lists_the_subcommands():
         assert f"    {cmd}" in out, cmd
 
 
+def test_the_committed_sample_bag_reads_and_names_its_teacher():
+    import json
+
+    out = subprocess.run([VKD, "bag", "info", str(Path(__file__).parents[1] / "bags/samples/acrobot_seed0_3ep"), "--json"],
+                         capture_output=True, text=True, check=True).stdout
+    info = json.loads(out)
+    assert info["episodes"] == 3 and info["env_id"] == "vkd/AcrobotPixels-v0"
+    assert info["teacher"].endswith("models/teachers/acrobot_seed0.pt")
+
+
 def test_user_mistakes_give_usage_errors_not_tracebacks():
     done = subprocess.run([VKD, "evaluate", "--env", "pong"], capture_output=True, text=True)
     assert done.returncode == 2 and "invalid choice" in done.stderr and "Traceback" not in done.stderr

@@ -16,7 +16,6 @@ from vkd_env.errors import VkdError
 ENVS = ("cartpole", "acrobot")
 HEADS = ("d512", "d16", "d8", "angle", "amplitude")
 EXIT_USER_ERROR = 2
-EXIT_NOT_IMPLEMENTED = 3
 
 
 def _target(spec: str) -> Callable[[argparse.Namespace], int]:
@@ -25,14 +24,6 @@ def _target(spec: str) -> Callable[[argparse.Namespace], int]:
     def call(args: argparse.Namespace) -> int:
         module, func = spec.split(":")
         return getattr(importlib.import_module(module), func)(args)
-
-    return call
-
-
-def _pending(command: str, issue: int) -> Callable[[argparse.Namespace], int]:
-    def call(_args: argparse.Namespace) -> int:
-        print(f"vkd {command}: not implemented yet (tracked in issue #{issue}).", file=sys.stderr)
-        return EXIT_NOT_IMPLEMENTED
 
     return call
 
@@ -167,11 +158,14 @@ def build_parser() -> argparse.ArgumentParser:
     _seed(q)
     _json(q)
     q.set_defaults(func=_target("vkd_train.bench_dataset:run"))
-    for name, issue, text in (("loop", 8, "lockstep steps/s and latency over ROS vs in-process"),):
-        q = bench.add_parser(name, help=text)
-        _seed(q)
-        _json(q)
-        q.set_defaults(func=_pending(f"bench {name}", issue))
+    q = bench.add_parser("loop", help="lockstep steps/s and latency over ROS vs in-process")
+    q.add_argument("--env", choices=ENVS, default="cartpole")
+    q.add_argument("--steps", type=int, default=2000, help="steps measured per head over ROS")
+    q.add_argument("--heads", nargs="+", default=["teacher", "d512", "d16", "d8", "angle", "amplitude"],
+                   choices=["teacher", *HEADS])
+    _seed(q)
+    _json(q)
+    q.set_defaults(func=_target("vkd_train.bench_loop:run"))
 
     p = sub.add_parser("demo", help="the whole pipeline at small scale (what `make demo` runs)")
     _seed(p)

@@ -88,6 +88,9 @@ def test_head_node_killed_and_restarted_the_env_waits_and_continues(home):
         loop.spin_until(lambda: watch.steps() >= 50, 60, "50 steps")
         loop.kill(loop.head, signal.SIGKILL)  # the node itself, not only `ros2 run`
         loop.head.wait(timeout=10)
+        settle = time.monotonic() + 0.5  # an action already on the wire may still land
+        while time.monotonic() < settle:
+            loop.executor.spin_once(timeout_sec=0.05)
         frozen = watch.steps()
         end = time.monotonic() + 2.0
         while time.monotonic() < end:

@@ -112,7 +112,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--temperature", type=float, default=2.0, help="distillation temperature T (default 2)")
     p.add_argument("--epochs", type=int, default=20)
     p.add_argument("--batch-size", type=int, default=256)
-    p.add_argument("--lr", type=float, default=None, help="Adam learning rate (default 1e-3 classical, 1e-2 VQC)")
+    p.add_argument("--lr", type=float, default=None, help="Adam learning rate of classical heads and the angle bottleneck (default 1e-3)")
+    p.add_argument("--lr-circuit", type=float, default=None,
+                   help="Adam learning rate of a VQC's rotation angles and read-out (default 1e-2)")
     _seed(p)
     p.add_argument("--eval-every", type=int, default=5, help="evaluate every K epochs (and at the end)")
     p.add_argument("--eval-episodes", type=int, default=100)

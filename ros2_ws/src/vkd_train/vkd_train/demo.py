@@ -71,7 +71,7 @@ def run(args: argparse.Namespace) -> int:
     results = {}
     for head in ("angle", "d8"):
         cfg = {"bag": [str(bag)], "head": head, "budget": None, "temperature": 2.0, "epochs": args.epochs,
-               "batch_size": 256, "lr": None, "seed": args.seed, "eval_every": args.epochs, "eval_episodes": 10,
+               "batch_size": 256, "lr": None, "lr_circuit": None, "seed": args.seed, "eval_every": args.epochs, "eval_episodes": 10,
                "eval_seed": 1_000_000, "backend": "fused", "out": str(out / head), "teacher": str(teacher), "threads": 1}
         results[head] = distill(cfg)
         r = results[head]

@@ -13,9 +13,12 @@ the dataset and teacher hashes, and the full configuration.
 
 Defaults, and why: T = 2 (soft targets carry the teacher's preferences between actions, which
 matters on CartPole where the teacher's margins are small; T = 1 learns the same but slower in
-our checks), Adam with lr 1e-3 for classical heads and 1e-2 for VQC heads (rotation angles move
-on a scale of radians; 1e-3 left the amplitude head far from converged), batch 256, 20 epochs.
+our checks), Adam with lr 1e-3 for the classical heads and the angle head's 512 -> 8 bottleneck,
+and 1e-2 for a VQC's rotation angles and its read-out of <Z> (angles move on a scale of radians and
+<Z> lies in [-1, 1]: 1e-3 left the amplitude head far from converged, while 1e-2 on the bottleneck
+saturated pi*tanh on a teacher with large features), batch 256, 20 epochs.
 Deterministic for a seed: the batch order, initialisation and evaluation all derive from it.
+The angle head's bottleneck gets a data-dependent initial scale (:func:`init_angle_bottleneck`).
 """
 from __future__ import annotations
 
@@ -37,7 +40,7 @@ from vkd_train import dataset as ds
 from vkd_train.evaluation import evaluate
 
 QUANTUM = ("angle", "amplitude")
-DEFAULT_LR = {"classical": 1e-3, "quantum": 1e-2}
+DEFAULT_LR = {"classical": 1e-3, "quantum": 1e-2}  # linear layers / circuit rotation angles
 
 
 def kd_loss(student_logits: torch.Tensor, teacher_logits: torch.Tensor, temperature: float) -> torch.Tensor:
@@ -92,6 +95,19 @@ def _forward(head, features: torch.Tensor, timer: CircuitTimer | None) -> torch.
     return head.readout(z)
 
 
+def init_angle_bottleneck(head, features: torch.Tensor, target_std: float = 0.5) -> float:
+    """Data-dependent init of the angle head's 512 -> 8 bottleneck: scale it so its outputs have
+    std ``target_std`` on the training features. Teachers' feature scales differ a lot; without this a
+    large-norm encoder saturates pi*tanh(z) at +-pi from the first step and the head never learns
+    (seen: one of five Acrobot teachers stuck at its initial loss). Returns the factor applied."""
+    with torch.no_grad():
+        std = float(head.pre(features).std())
+        factor = target_std / std if std > target_std else 1.0
+        head.pre.weight.mul_(factor)
+        head.pre.bias.mul_(factor)
+    return factor
+
+
 def resolve_teacher(data: ds.KDDataset, bags: list[str], teacher: str | None) -> Path:
     """The teacher the bags were recorded with (their provenance), checked by sha256."""
     import yaml
@@ -131,8 +147,17 @@ def distill(cfg: dict, progress: bool = True) -> dict:
     n_actions = data.n_actions
     head = make_head(cfg["head"], n_actions, backend=cfg["backend"])
     quantum = cfg["head"] in QUANTUM
-    lr = cfg["lr"] if cfg["lr"] is not None else DEFAULT_LR["quantum" if quantum else "classical"]
-    opt = torch.optim.Adam(head.parameters(), lr=lr)
+    lr = cfg["lr"] if cfg["lr"] is not None else DEFAULT_LR["classical"]
+    lr_circuit = cfg.get("lr_circuit") if cfg.get("lr_circuit") is not None else DEFAULT_LR["quantum"]
+    if cfg["head"] == "angle":
+        init_angle_bottleneck(head, torch.as_tensor(data.features[:4096]))
+    if quantum:  # the circuit and its read-out of <Z> in [-1, 1] at lr_circuit; the 512 -> 8 bottleneck at lr
+        groups = [{"params": [head.weights, *head.readout.parameters()], "lr": lr_circuit}]
+        if head.pre is not None:
+            groups.append({"params": list(head.pre.parameters()), "lr": lr})
+        opt = torch.optim.Adam(groups)
+    else:
+        opt = torch.optim.Adam(head.parameters(), lr=lr)
     timer = CircuitTimer(head) if quantum else None
     features = torch.as_tensor(data.features)
     targets = torch.as_tensor(data.logits)
@@ -203,7 +228,7 @@ def distill(cfg: dict, progress: bool = True) -> dict:
         "eval_seconds": sum(e["seconds"] for e in evals), "losses": losses,
         "dataset": {"steps": len(data), "episodes": data.n_episodes, "sha256": data.sha256(), "bags": data.sources},
         "teacher": {"path": str(teacher_path), "encoder_sha256": teacher.metadata["encoder_sha256"]},
-        "config": {**cfg, "lr": lr},
+        "config": {**cfg, "lr": lr, "lr_circuit": lr_circuit if quantum else None},
     }
     tmp = out / "result.json.tmp"
     tmp.write_text(json.dumps(result, indent=2))
@@ -213,7 +238,8 @@ def distill(cfg: dict, progress: bool = True) -> dict:
 
 def config_from_args(args: argparse.Namespace) -> dict:
     return {"bag": [str(b) for b in args.bag], "head": args.head, "budget": args.budget, "temperature": args.temperature,
-            "epochs": args.epochs, "batch_size": args.batch_size, "lr": args.lr, "seed": args.seed,
+            "epochs": args.epochs, "batch_size": args.batch_size, "lr": args.lr, "lr_circuit": args.lr_circuit,
+            "seed": args.seed,
             "eval_every": args.eval_every, "eval_episodes": args.eval_episodes, "eval_seed": args.eval_seed,
             "backend": args.backend, "out": str(args.out), "teacher": args.teacher, "threads": args.threads}
 

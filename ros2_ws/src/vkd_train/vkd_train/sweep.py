@@ -29,7 +29,7 @@ import yaml
 from vkd_env.errors import VkdError
 
 DEFAULT_DISTILL = {"epochs": 20, "eval_every": 5, "eval_episodes": 100, "eval_seed": 1_000_000, "temperature": 2.0,
-                   "batch_size": 256, "lr": None, "backend": "fused", "threads": 1}
+                   "batch_size": 256, "lr": None, "lr_circuit": None, "backend": "fused", "threads": 1}
 
 
 @dataclass(frozen=True)

@@ -1,6 +1,7 @@
-/* vkd fast renderer kernels: SDL_gfx's polygon fill and anti-aliased lines, and a sparse
- * INTER_AREA downsample of (patch - background). Same rules as render.py's numpy versions,
- * which stay the reference and the fallback. Built on first use by vkd_env/raster.py. */
+/* vkd fast renderer: whole CartPole/Acrobot scenes with SDL_gfx's polygon fill, anti-aliased lines
+ * and circles, and a sparse INTER_AREA downsample of what the shapes changed. Same rules as
+ * render.py's numpy primitives, which stay the readable reference and the fallback.
+ * Built on first use by vkd_env/raster.py. */
 #include <stdint.h>
 #include <stdlib.h>
 #include <string.h>
@@ -8,131 +9,6 @@
 #ifndef M_PI
 #define M_PI 3.14159265358979323846
 #endif
-
-static inline void blend(double *img, int h, int w, int x, int y, double value, int weight) {
-    if (x < 0 || x >= w || y < 0 || y >= h) return;
-    double alpha = (double)((255 * weight) >> 8) / 256.0;
-    double *p = img + (long)y * w + x;
-    *p += (value - *p) * alpha;
-}
-
-static inline void put(double *img, int h, int w, int x, int y, double value) {
-    if (x < 0 || x >= w || y < 0 || y >= h) return;
-    img[(long)y * w + x] = value;
-}
-
-/* SDL_gfx filledPolygon: 16.16 fixed-point scanline crossings, spans [round(a+1), round(b-1)]. */
-void vkd_fill_polygon(double *img, int h, int w, const int *vx, const int *vy, int n,
-                      double value, int ox, int oy) {
-    int miny = vy[0], maxy = vy[0];
-    for (int i = 1; i < n; i++) {
-        if (vy[i] < miny) miny = vy[i];
-        if (vy[i] > maxy) maxy = vy[i];
-    }
-    int64_t ints[16];
-    if (n > 16) return;
-    for (int y = miny; y <= maxy; y++) {
-        int k = 0;
-        for (int i = 0; i < n; i++) {
-            int a = i == 0 ? n - 1 : i - 1, b = i == 0 ? 0 : i;
-            int y1 = vy[a], y2 = vy[b], x1, x2;
-            if (y1 < y2) { x1 = vx[a]; x2 = vx[b]; }
-            else if (y1 > y2) { y2 = vy[a]; y1 = vy[b]; x2 = vx[a]; x1 = vx[b]; }
-            else continue;
-            if ((y >= y1 && y < y2) || (y == maxy && y > y1 && y <= y2)) {
-                int64_t q = ((int64_t)65536 * (y - y1)) / (y2 - y1); /* C truncation */
-                ints[k++] = q * (x2 - x1) + (int64_t)65536 * x1;
-            }
-        }
-        for (int i = 1; i < k; i++) { /* insertion sort */
-            int64_t v = ints[i]; int j = i - 1;
-            while (j >= 0 && ints[j] > v) { ints[j + 1] = ints[j]; j--; }
-            ints[j + 1] = v;
-        }
-        int row = y - oy;
-        if (row < 0 || row >= h) continue;
-        for (int i = 0; i + 1 < k; i += 2) {
-            int64_t xa = ints[i] + 1, xb = ints[i + 1] - 1;
-            int a = (int)((xa >> 16) + ((xa & 32768) >> 15)) - ox;
-            int b = (int)((xb >> 16) + ((xb & 32768) >> 15)) - ox;
-            if (a < 0) a = 0;
-            if (b > w - 1) b = w - 1;
-            double *p = img + (long)row * w;
-            for (int x = a; x <= b; x++) p[x] = value;
-        }
-    }
-}
-
-/* SDL_gfx _aalineRGBA with draw_endpoint = 0 (what aapolygon draws for each edge). */
-void vkd_aa_line(double *img, int h, int w, int x1, int y1, int x2, int y2, double value, int ox, int oy) {
-    x1 -= ox; x2 -= ox; y1 -= oy; y2 -= oy;
-    int xx0 = x1, yy0 = y1, xx1 = x2, yy1 = y2;
-    if (yy0 > yy1) { int t = yy0; yy0 = yy1; yy1 = t; t = xx0; xx0 = xx1; xx1 = t; }
-    int dx = xx1 - xx0, dy = yy1 - yy0, xdir = 1;
-    if (dx < 0) { xdir = -1; dx = -dx; }
-    if (dx == 0) {
-        if (dy > 0) for (int y = yy0; y <= yy0 + dy; y++) put(img, h, w, x1, y, value);
-        else put(img, h, w, x1, y1, value);
-        return;
-    }
-    if (dy == 0) {
-        int a = xx0, b = xx0 + xdir * dx;
-        if (a > b) { int t = a; a = b; b = t; }
-        for (int x = a; x <= b; x++) put(img, h, w, x, y1, value);
-        return;
-    }
-    blend(img, h, w, x1, y1, value, 256);
-    uint32_t erracc = 0, erracctmp, erradj, wgt;
-    if (dy > dx) {
-        erradj = (uint32_t)(((uint32_t)(dx << 16) / (uint32_t)dy) << 16);
-        int x0pxdir = xx0 + xdir;
-        while (--dy) {
-            erracctmp = erracc;
-            erracc += erradj;
-            if (erracc <= erracctmp) { xx0 = x0pxdir; x0pxdir += xdir; }
-            yy0++;
-            wgt = (erracc >> 24) & 255;
-            blend(img, h, w, xx0, yy0, value, 255 - (int)wgt);
-            blend(img, h, w, x0pxdir, yy0, value, (int)wgt);
-        }
-    } else {
-        erradj = (uint32_t)(((uint32_t)(dy << 16) / (uint32_t)dx) << 16);
-        int y0p1 = yy0 + 1;
-        while (--dx) {
-            erracctmp = erracc;
-            erracc += erradj;
-            if (erracc <= erracctmp) { yy0 = y0p1; y0p1++; }
-            xx0 += xdir;
-            wgt = (erracc >> 24) & 255;
-            blend(img, h, w, xx0, yy0, value, 255 - (int)wgt);
-            blend(img, h, w, xx0, y0p1, value, (int)wgt);
-        }
-    }
-}
-
-/* out[i*ow + j] += sum over patch pixels of (patch - bg) * wy * wx, where input column x
- * (row y) gives weight cw[x] to output column cj[x] and 1 - cw[x] to cj[x] + 1. */
-void vkd_area_delta(const double *patch, const double *bg, int h, int w, int bg_stride, int X0, int Y0,
-                    const int *cj, const double *cw, const int *ri, const double *rw, double *out, int ow) {
-    for (int r = 0; r < h; r++) {
-        const double *p = patch + (long)r * w, *q = bg + (long)(Y0 + r) * bg_stride + X0;
-        int y = Y0 + r, i = ri[y];
-        double wy0 = rw[y], wy1 = 1.0 - wy0;
-        for (int c = 0; c < w; c++) {
-            double d = p[c] - q[c];
-            if (d == 0.0) continue;
-            int x = X0 + c, j = cj[x];
-            double wx0 = cw[x], wx1 = 1.0 - wx0;
-            double *o = out + (long)i * ow + j;
-            o[0] += d * wy0 * wx0;
-            if (wx1 > 0) o[1] += d * wy0 * wx1;
-            if (wy1 > 0) {
-                o[ow] += d * wy1 * wx0;
-                if (wx1 > 0) o[ow + 1] += d * wy1 * wx1;
-            }
-        }
-    }
-}
 
 /* ------------------------------------------------------------------------------------------
  * Whole scenes. A canvas holds the full-resolution gray image in pygame's coordinates (before

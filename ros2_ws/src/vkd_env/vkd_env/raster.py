@@ -56,11 +56,6 @@ def load():
     if path is None:
         return None
     lib = ctypes.CDLL(str(path))
-    lib.vkd_fill_polygon.argtypes = [_DP, _I, _I, _IP, _IP, _I, _D, _I, _I]
-    lib.vkd_aa_line.argtypes = [_DP, _I, _I, _I, _I, _I, _I, _D, _I, _I]
-    lib.vkd_area_delta.argtypes = [_DP, _DP, _I, _I, _I, _I, _I, _IP, _DP, _IP, _DP, _DP, _I]
-    for f in (lib.vkd_fill_polygon, lib.vkd_aa_line, lib.vkd_area_delta):
-        f.restype = None
     _V = ctypes.c_void_p
     _U8 = np.ctypeslib.ndpointer(dtype=np.uint8, flags="C_CONTIGUOUS")
     lib.vkd_canvas_new.argtypes = [_I, _I, _DP, _IP, _DP, _IP, _DP, _DP, _D]

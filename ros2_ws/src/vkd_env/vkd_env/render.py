@@ -325,7 +325,8 @@ def _aa_ellipse(img: np.ndarray, x: int, y: int, rx: int, ry: int) -> None:
 
 
 class Kernels:
-    """The drawing kernels: compiled C (``_raster.c``) when available, else the numpy ones above."""
+    """Where the compiled C library lives (``_raster.c``: whole scenes, see :class:`_CScene`); the
+    numpy scenes below draw with the numpy primitives above, the same rules, as the fallback."""
 
     def __init__(self, use_c: bool = True):
         from vkd_env import raster
@@ -336,19 +337,8 @@ class Kernels:
     def name(self) -> str:
         return "c" if self.lib is not None else "numpy"
 
-    def fill(self, img, vx, vy, value, ox=0, oy=0) -> None:
-        if self.lib is None:
-            return fill_polygon(img, vx, vy, value, ox, oy)
-        vx, vy = np.ascontiguousarray(vx, np.int32), np.ascontiguousarray(vy, np.int32)
-        self.lib.vkd_fill_polygon(img, img.shape[0], img.shape[1], vx, vy, len(vx), float(value), ox, oy)
-
-    def aa_polygon(self, img, vx, vy, value, ox=0, oy=0) -> None:
-        if self.lib is None:
-            return aa_polygon(img, vx, vy, value, ox, oy)
-        n, h, w, f = len(vx), img.shape[0], img.shape[1], self.lib.vkd_aa_line
-        for i in range(n):
-            j = (i + 1) % n
-            f(img, h, w, int(vx[i]), int(vy[i]), int(vx[j]), int(vy[j]), float(value), ox, oy)
+    fill = staticmethod(fill_polygon)
+    aa_polygon = staticmethod(aa_polygon)
 
 
 def _area_table(n_in: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -373,9 +363,8 @@ def _area_table(n_in: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 class _BlockResizer:
     """INTER_AREA to 84x84 done block-wise: only the touched blocks are resized and pasted."""
 
-    def __init__(self, width: int, height: int, background: np.ndarray, kernels: "Kernels"):
+    def __init__(self, width: int, height: int, background: np.ndarray):
         self.w, self.h = width, height
-        self.kernels = kernels
         self.cj, self.cw, wx = _area_table(width)
         self.ri, self.rw, wy = _area_table(height)
         self.norm = (width / FRAME) * (height / FRAME)
@@ -396,14 +385,6 @@ class _BlockResizer:
         return X0, max(X1, X0), Y0, max(Y1, Y0)
 
     def compose(self, patch: np.ndarray, X0: int, Y0: int, out: np.ndarray | None = None) -> np.ndarray:
-        lib = self.kernels.lib
-        if lib is not None:  # sparse INTER_AREA of (patch - background): only changed pixels cost
-            acc = np.zeros((FRAME + 1, FRAME + 1))
-            patch = np.ascontiguousarray(patch)
-            lib.vkd_area_delta(patch, self.background, patch.shape[0], patch.shape[1], self.w, X0, Y0,
-                               self.cj, self.cw, self.ri, self.rw, acc, FRAME + 1)
-            frame = np.rint(self.bg_float + acc[:FRAME, :FRAME] / self.norm)
-            return np.clip(frame, 0, 255).astype(np.uint8) if out is None else np.clip(frame, 0, 255, out=out, casting="unsafe")
         frame = self.bg_frame.copy() if out is None else out
         if out is not None:
             out[...] = self.bg_frame
@@ -431,7 +412,7 @@ class CartPoleScene:
         self.polelen = self.scale * (2 * 0.5)
         bg = np.full((self.H, self.W), WHITE)
         bg[self.H - 1 - 100, :] = 0.0  # gfxdraw.hline(0, W, carty=100), after the flip
-        self.resizer = _BlockResizer(self.W, self.H, bg, kernels)
+        self.resizer = _BlockResizer(self.W, self.H, bg)
         self.axle = CircleSprite.make(5)
 
     def frame(self, state) -> np.ndarray:
@@ -479,7 +460,7 @@ class AcrobotScene:
         bg = np.full((self.H, self.W), WHITE)
         self.line_y = int(1 * self.scale + self.offset)
         bg[self.H - 1 - self.line_y, :] = 0.0  # pygame.draw.line at y = 1*scale + offset
-        self.resizer = _BlockResizer(self.W, self.H, bg, kernels)
+        self.resizer = _BlockResizer(self.W, self.H, bg)
         self.joint = CircleSprite.make(int(0.1 * self.scale))
 
     def frame(self, state) -> np.ndarray:

@@ -133,6 +133,9 @@ def test_1000_malformed_messages_change_nothing(home):
                                               QoSProfile(**deep, durability=DurabilityPolicy.TRANSIENT_LOCAL))
         junk_act = loop.node.create_publisher(Joy, "/vkd/action", QoSProfile(**deep))
         loop.spin_until(lambda: "vkd/head_node" in loop.diagnostics, 30, "head diagnostics")
+        # a volatile writer's messages before discovery completes reach no one: wait for both readers
+        loop.spin_until(lambda: junk_obs.get_subscription_count() >= 1 and junk_act.get_subscription_count() >= 1,
+                        30, "the nodes to discover the injector")
         for k in range(1000):
             img = Image(encoding="rgb8", height=84, width=84, step=252, data=bytes(10))
             junk_obs.publish(img)

@@ -157,7 +157,8 @@ def figures(rows: list[dict], t2: list[dict], out: Path) -> list[str]:
             ax.set_title(ENV_LABELS[env])
             ax.set_xlabel("KD budget (thousand steps)")
             ax.set_ylabel("selected return")
-            ax.legend(fontsize=8)
+            if ax.get_legend_handles_labels()[0]:
+                ax.legend(fontsize=8)
         fig.tight_layout()
         fig.savefig(out / "budget.png", dpi=120)
         plt.close(fig)
@@ -173,7 +174,8 @@ def figures(rows: list[dict], t2: list[dict], out: Path) -> list[str]:
             ax.set_title(ENV_LABELS[env])
             ax.set_xlabel("trainable head parameter reduction vs D512 (%)")
             ax.set_ylabel("selected return")
-            ax.legend(fontsize=8)
+            if ax.get_legend_handles_labels()[0]:
+                ax.legend(fontsize=8)
         fig.tight_layout()
         fig.savefig(out / "tradeoff.png", dpi=120)
         plt.close(fig)

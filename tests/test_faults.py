@@ -42,8 +42,8 @@ class Watch:
         by_episode: dict[int, list[int]] = {}
         for _, e, t in self.transitions:
             by_episode.setdefault(e, []).append(t)
-        for e, ts in by_episode.items():
-            assert ts == list(range(len(ts))), f"episode {e}: steps {ts[:5]}... not contiguous"
+        for e, ts in by_episode.items():  # the watcher may join after the loop started: from its first step on
+            assert ts == list(range(ts[0], ts[0] + len(ts))), f"episode {e}: steps {ts[:5]}... not contiguous"
 
 
 @pytest.fixture

@@ -64,7 +64,6 @@ def test_recorded_bag_is_rosbag2_v9_mcap_with_provenance_and_teacher_returns(rec
     assert returns == ref["returns"]
     # features and logits are the teacher's on the recorded observations
     from rosbags.highlevel import AnyReader
-    from vkd_env.env_node import image_to_observation
 
     with AnyReader([recorded], default_typestore=bf.typestore()) as r:
         conn = [c for c in r.connections if c.topic == bf.OBS]

@@ -97,7 +97,6 @@ def test_realtime_mode_steps_on_its_own_holding_the_last_action(procs, client):
 
 def test_reset_service_abandons_the_episode_and_reports_it(procs, client):
     from std_srvs.srv import Trigger
-    import rclpy
 
     start_env_node(procs, "env:=cartpole", "seed:=3")
     client.spin_until(lambda: client.observations, what="first observation")

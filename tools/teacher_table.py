@@ -1,7 +1,6 @@
 #!/usr/bin/env python3
 """Prints the README's teacher table (like the paper's Table 1) from the shipped checkpoints' metadata."""
 import json
-import sys
 from pathlib import Path
 
 import numpy as np

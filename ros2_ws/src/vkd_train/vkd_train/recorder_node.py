@@ -17,7 +17,6 @@ its last complete block and closed in place; after SIGKILL, ``vkd bag repair PAT
 from __future__ import annotations
 
 import sys
-import time
 
 import numpy as np
 import rclpy

@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import time
 from pathlib import Path
 
@@ -260,7 +259,6 @@ def run(args: argparse.Namespace) -> int:
     torch.set_num_threads(max(1, args.threads))
     work = Path(str(out) + ".work")
     log = Log(work / "log.jsonl")
-    t0 = time.perf_counter()
     config = {"env": args.env, "seed": args.seed, "route": args.route, "rounds": args.rounds,
               "updates": args.updates, "finetune_steps": args.finetune_steps, "direct_steps": args.direct_steps}
     config["preprocess"] = PREPROCESS

@@ -17,6 +17,10 @@ from pathlib import Path
 import numpy as np
 
 SOURCE = Path(__file__).with_name("_raster.c")
+# Read once, at import: a process always builds and loads the C source that matches the Python
+# bindings it started with, even if the file is edited while it runs (seen: a long job loading a
+# newer library with other symbols).
+SOURCE_BYTES = SOURCE.read_bytes()
 _DP = np.ctypeslib.ndpointer(dtype=np.float64, flags="C_CONTIGUOUS")
 _IP = np.ctypeslib.ndpointer(dtype=np.int32, flags="C_CONTIGUOUS")
 _I = ctypes.c_int
@@ -28,7 +32,7 @@ def _cache_dir() -> Path:
 
 
 def _build() -> Path | None:
-    digest = hashlib.sha256(SOURCE.read_bytes()).hexdigest()[:16]
+    digest = hashlib.sha256(SOURCE_BYTES).hexdigest()[:16]
     target = _cache_dir() / f"vkd_raster_{digest}.so"
     if target.is_file():
         return target
@@ -38,13 +42,17 @@ def _build() -> Path | None:
     target.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(suffix=".so", dir=target.parent)
     os.close(fd)
+    src = Path(tmp).with_suffix(".c")
     try:
-        subprocess.run([cc, "-O3", "-shared", "-fPIC", "-o", tmp, str(SOURCE), "-lm"],
+        src.write_bytes(SOURCE_BYTES)
+        subprocess.run([cc, "-O3", "-shared", "-fPIC", "-o", tmp, str(src), "-lm"],
                        check=True, capture_output=True, timeout=120)
         os.replace(tmp, target)  # atomic: concurrent first uses never see a half-written file
     except (OSError, subprocess.SubprocessError):
         Path(tmp).unlink(missing_ok=True)
         return None
+    finally:
+        src.unlink(missing_ok=True)
     return target
 
 

@@ -46,7 +46,7 @@ from sensor_msgs.msg import Image, JointState, Joy
 from std_srvs.srv import Trigger
 
 from vkd_env.envs import ENV_IDS, MAX_STEPS, PixelEnv
-from vkd_env.spin import spin_until
+from vkd_env.spin import publish_status, spin_until
 
 OBS_TOPIC, ACTION_TOPIC, EPISODE_TOPIC, RESET_SERVICE = "/vkd/observation", "/vkd/action", "/vkd/episode", "/vkd/reset"
 TRANSITION_TOPIC = "/vkd/transition"
@@ -285,12 +285,8 @@ class EnvNode(Node):
                   "longest_pause_s": f"{self.longest_pause_s:.2f}",
                   **{k: str(v) for k, v in self.counts.items()}, "mode": self.mode, "env": ENV_IDS[self.env_name]}
         rejected = self.counts["stale"] + self.counts["out_of_range"] + self.counts["malformed"]
-        status = DiagnosticStatus(level=DiagnosticStatus.WARN if rejected else DiagnosticStatus.OK, name="vkd/env_node",
-                                  message=f"{rejected} rejected actions" if rejected else "ok", hardware_id="vkd",
-                                  values=[KeyValue(key=k, value=v) for k, v in values.items()])
-        msg = DiagnosticArray(status=[status])
-        msg.header.stamp = self.get_clock().now().to_msg()
-        self.diag_pub.publish(msg)
+        publish_status(self, self.diag_pub, "vkd/env_node", DiagnosticStatus.WARN if rejected else DiagnosticStatus.OK,
+                       f"{rejected} rejected actions" if rejected else "ok", values)
 
 
 def main(args: list[str] | None = None) -> int:

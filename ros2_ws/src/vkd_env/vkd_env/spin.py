@@ -25,3 +25,14 @@ def spin_until(node, done: Callable[[], bool] = lambda: False, period: float = 0
             raise
         return True
     return not rclpy.ok()
+
+
+def publish_status(node, publisher, name: str, level: bytes, message: str, values: dict[str, str]) -> None:
+    """Publish one ``DiagnosticStatus`` (hardware ``vkd``) on ``/diagnostics``, stamped now."""
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+
+    status = DiagnosticStatus(level=level, name=name, message=message, hardware_id="vkd",
+                              values=[KeyValue(key=k, value=v) for k, v in values.items()])
+    msg = DiagnosticArray(status=[status])
+    msg.header.stamp = node.get_clock().now().to_msg()
+    publisher.publish(msg)

@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 import rclpy
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.node import Node
 from sensor_msgs.msg import Image, Joy
@@ -39,7 +39,7 @@ from sensor_msgs.msg import Image, Joy
 from vkd_env.env_node import ACTION_QOS, ACTION_TOPIC, OBS_SUB_QOS, OBS_TOPIC, image_to_observation
 from vkd_env.envs import ENV_IDS
 from vkd_env.errors import VkdError
-from vkd_env.spin import spin_until
+from vkd_env.spin import publish_status, spin_until
 from vkd_policy import paths
 
 HEADS = ("teacher", "d512", "d16", "d8", "angle", "amplitude")
@@ -184,13 +184,8 @@ class HeadNode(Node):
         if self.latency_ms:
             lat = np.array(self.latency_ms)
             values.update(latency_p50_ms=f"{np.percentile(lat, 50):.3f}", latency_p99_ms=f"{np.percentile(lat, 99):.3f}")
-        status = DiagnosticStatus(
-            level=DiagnosticStatus.ERROR if self.problem else DiagnosticStatus.OK, name="vkd/head_node",
-            message=self.problem or "serving", hardware_id="vkd",
-            values=[KeyValue(key=k, value=v) for k, v in values.items()])
-        msg = DiagnosticArray(status=[status])
-        msg.header.stamp = self.get_clock().now().to_msg()
-        self._diag_pub.publish(msg)
+        publish_status(self, self._diag_pub, "vkd/head_node",
+                       DiagnosticStatus.ERROR if self.problem else DiagnosticStatus.OK, self.problem or "serving", values)
 
 
 def main(args: list[str] | None = None) -> int:

@@ -98,9 +98,10 @@ def test_head_node_killed_and_restarted_the_env_waits_and_continues(home):
         loop.head = loop.start_head()
         loop.spin_until(lambda: watch.steps() >= frozen + 50, 90, "50 steps after the restart")
         watch.check_no_step_lost_or_doubled()
-        loop.spin_until(lambda: int(loop.diagnostics.get("vkd/env_node", {}).get("pauses", 0)) >= 1, 10, "pause report")
-        d = loop.diagnostics["vkd/env_node"]
-        assert float(d["longest_pause_s"]) >= 2.0
+        # the policy was away > 2.5 s: the env reports a pause at least that long (its start-up wait is shorter)
+        loop.spin_until(lambda: float(loop.diagnostics.get("vkd/env_node", {}).get("longest_pause_s", 0)) >= 2.5, 10,
+                        "a pause report of the head's absence")
+        assert int(loop.diagnostics["vkd/env_node"]["pauses"]) >= 1
     finally:
         loop.close()
 
@@ -123,7 +124,7 @@ def test_env_node_restarted_head_node_keeps_serving(home):
 
 @pytest.mark.slow
 def test_1000_malformed_messages_change_nothing(home):
-    loop = _loop(home, episodes=2, seed=7)
+    loop = _loop(home, episodes=0, seed=7)
     try:
         from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 
@@ -142,12 +143,21 @@ def test_1000_malformed_messages_change_nothing(home):
             bad.buttons = [] if k % 2 else [1, 2]
             junk_act.publish(bad)
             loop.executor.spin_once(timeout_sec=0.002)  # paced: an unpaced burst is lost by any KEEP_LAST reader
-        loop.spin_until(lambda: len(loop.episodes) >= 2, 300, "2 episodes")
-        loop.spin_until(lambda: loop.diagnostics.get("vkd/head_node", {}).get("malformed") == "1000"
-                        and loop.diagnostics.get("vkd/env_node", {}).get("malformed") == "1000", 20, "counts")
-        assert loop.env_proc.poll() in (None, 0) and loop.head.poll() is None
-        returns = [float(e["return"]) for e in sorted(loop.episodes, key=lambda e: int(e["episode"]))]
+
+        def counts():
+            return (loop.diagnostics.get("vkd/head_node", {}).get("malformed"),
+                    loop.diagnostics.get("vkd/env_node", {}).get("malformed"))
+
+        try:
+            loop.spin_until(lambda: counts() == ("1000", "1000"), 30, "both nodes to count 1000 malformed messages")
+        except Exception as error:
+            raise AssertionError(f"malformed counts (head, env) = {counts()}") from error
+        # every episode that overlapped the junk, plus one, must be exactly what it is without junk
+        compare = len(loop.episodes) + 1
+        loop.spin_until(lambda: len(loop.episodes) >= compare, 120, f"{compare} episodes")
+        assert loop.env_proc.poll() is None and loop.head.poll() is None
+        returns = [float(e["return"]) for e in sorted(loop.episodes, key=lambda e: int(e["episode"]))][:compare]
     finally:
         loop.close()
     policy = load_policy(home / "models/heads/acrobot_seed0_d8.pt", teacher=home / "models/teachers/acrobot_seed0.pt")
-    assert returns == evaluate(policy.act, "acrobot", episodes=2, seed=7)["returns"]
+    assert returns == evaluate(policy.act, "acrobot", episodes=compare, seed=7)["returns"]

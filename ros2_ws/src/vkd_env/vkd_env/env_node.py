@@ -40,6 +40,7 @@ import rclpy
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rclpy.duration import Duration
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import Image, JointState, Joy
@@ -241,10 +242,8 @@ class EnvNode(Node):
         return action
 
     def _on_action(self, msg: Joy) -> None:
-        if self.done:
-            return
-        action = self._validate(msg)
-        if action is None:
+        action = self._validate(msg)  # junk is counted even after the last episode
+        if action is None or self.done:
             return
         stamp = stamp_to_ns(msg.header.stamp)
         if self.mode == "realtime":
@@ -274,6 +273,17 @@ class EnvNode(Node):
         response.success, response.message = True, f"episode {self.episode} started (seed {self.seed + self.episode})"
         return response
 
+    def linger(self, spin_s: float = 1.0, ack_s: float = 5.0) -> None:
+        """After the last episode: final diagnostics, a moment for late subscribers, then wait (bounded)
+        until every reliable subscriber has acknowledged the episode results and transitions."""
+        self._publish_diagnostics()
+        end = time.monotonic() + spin_s
+        if spin_until(self, lambda: time.monotonic() > end, period=0.05):
+            return
+        for pub in (self.episode_pub, self.transition_pub):
+            if not pub.wait_for_all_acked(Duration(seconds=ack_s)):
+                self.get_logger().warning(f"leaving with unacknowledged messages on {pub.topic_name} after {ack_s:g} s")
+
     def _publish_diagnostics(self) -> None:
         now = time.monotonic()
         rate = (self.counts["steps"] - self._diag_steps) / max(now - self._diag_t, 1e-9)
@@ -299,8 +309,7 @@ def main(args: list[str] | None = None) -> int:
         return 2
     try:
         if not spin_until(node, lambda: node.done):
-            end = time.monotonic() + 1.0  # let reliable subscribers take the last messages, then leave
-            spin_until(node, lambda: time.monotonic() > end, period=0.05)
+            node.linger()
     finally:
         node.destroy_node()
         rclpy.try_shutdown()

@@ -1,8 +1,8 @@
 """``vkd record``: teacher rollouts over ROS 2 into a KD bag.
 
 Starts ``recorder`` and ``env_node`` as real ROS 2 processes (``ros2 run``) in lockstep, on a
-private DDS domain (``--domain-id``, default: one derived from the process id in 150..229) so no
-other node on your network can answer or disturb the recording, shows a progress bar per
+private DDS domain (``--domain-id``, default: one in 51..100 derived from the process id) so
+no other node on your network can answer or disturb the recording, shows a progress bar per
 episode, and prints what was recorded. Ctrl-C stops both cleanly: the bag keeps every completed
 step.
 """
@@ -16,6 +16,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from importlib import metadata as importlib_metadata
@@ -94,7 +95,12 @@ def run(args: argparse.Namespace) -> int:
         args.episodes = 0  # env_node runs until the recorder has its steps
     elif args.episodes < 1:
         raise VkdError("--episodes must be at least 1")
-    domain = args.domain_id if args.domain_id is not None else 150 + os.getpid() % 80
+    if args.domain_id is None:
+        from vkd_train.ros_eval import private_domain
+
+        domain = private_domain()
+    else:
+        domain = args.domain_id
     env = dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
     import base64
 
@@ -105,9 +111,11 @@ def run(args: argparse.Namespace) -> int:
                                  "-p", f"out:={out}", "-p", f"episodes:={args.episodes}", "-p", f"min_steps:={steps or 0}",
                                  "-p", f"provenance_b64:={prov}"],
                                 env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    env_node = subprocess.Popen([ros2, "run", "vkd_env", "env_node", "--ros-args", "-p", f"env:={args.env}",
-                                 "-p", f"seed:={args.seed}", "-p", f"episodes:={args.episodes}"],
-                                env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    env_log = tempfile.NamedTemporaryFile("w+", prefix="vkd-record-env_node-", suffix=".log", delete=False)
+    with env_log:  # a file, not an unread pipe: a full pipe would block the env node
+        env_node = subprocess.Popen([ros2, "run", "vkd_env", "env_node", "--ros-args", "-p", f"env:={args.env}",
+                                     "-p", f"seed:={args.seed}", "-p", f"episodes:={args.episodes}"],
+                                    env=env, stdin=subprocess.DEVNULL, stdout=env_log, stderr=subprocess.STDOUT)
     bar = tqdm(total=steps or args.episodes, desc=f"record {out.name}", unit="step" if steps else "ep")
     lines: list[str] = []
     returns: list[float] = []
@@ -148,8 +156,10 @@ def run(args: argparse.Namespace) -> int:
             env_node.wait(timeout=10)
     if code != 0:
         tail = "".join(lines[-8:])
-        raise VkdError(f"the recorder stopped with exit code {code}:\n{tail}",
+        env_tail = Path(env_log.name).read_text(errors="replace")[-1200:]
+        raise VkdError(f"the recorder stopped with exit code {code}:\n{tail}\nenv_node ({env_log.name}):\n{env_tail}",
                        f"see the message above; a partial bag is readable, `vkd bag repair {out}` if it is not")
+    Path(env_log.name).unlink(missing_ok=True)
     mean = sum(returns) / len(returns) if returns else float("nan")
     print(f"recorded {len(returns)} episodes into {out} (mean return {mean:.1f}); inspect with `vkd bag info {out}`")
     return 0

@@ -8,8 +8,10 @@ and seeds it gives the same episode returns as :func:`vkd_train.evaluation.evalu
 from __future__ import annotations
 
 import os
+import shutil
 import signal
 import subprocess
+import tempfile
 import time
 from pathlib import Path
 
@@ -33,7 +35,10 @@ class RosLoop:
 
         from vkd_env.env_node import EPISODE_SUB_QOS, EPISODE_TOPIC
 
-        self.domain = domain if domain is not None else 120 + os.getpid() % 100
+        self.domain = domain if domain is not None else private_domain()
+        # Each node's output goes to a file, never to an unread pipe (a full pipe would block the node).
+        self.log_dir = Path(tempfile.mkdtemp(prefix="vkd-ros-loop-"))
+        self.keep_logs = False
         self.env = dict(os.environ, ROS_DOMAIN_ID=str(self.domain), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
         head_args = ["-p", f"head:={head}", "-p", f"env:={env}", "-p", f"teacher_checkpoint:={teacher}",
                      "-p", f"backend:={backend}"]
@@ -42,8 +47,6 @@ class RosLoop:
         self.head_cmd = [_ros2(), "run", "vkd_policy", "head_node", "--ros-args", *head_args]
         self.env_cmd = [_ros2(), "run", "vkd_env", "env_node", "--ros-args", "-p", f"env:={env}",
                         "-p", f"seed:={seed}", "-p", f"episodes:={episodes}"]
-        self.head = self.start_head()
-        self.env_proc = self.start_env()
         self.context = rclpy.Context()
         rclpy.init(context=self.context, domain_id=self.domain)
         self.node = Node("vkd_ros_eval", context=self.context)
@@ -51,16 +54,52 @@ class RosLoop:
         self.executor.add_node(self.node)
         self.episodes: list[dict] = []
         self.diagnostics: dict[str, dict] = {}
-        self.node.create_subscription(DiagnosticArray, EPISODE_TOPIC, self._on_episode, EPISODE_SUB_QOS)
+        episode_sub = self.node.create_subscription(DiagnosticArray, EPISODE_TOPIC, self._on_episode, EPISODE_SUB_QOS)
         self.node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, 10)
+        # Order matters: a lockstep env_node cannot step before a policy answers, so the policy starts
+        # only once this listener has matched the env's episode writer. Discovery can take seconds, and
+        # an env that finished before the listener found it would take its results with it.
+        self.head: subprocess.Popen | None = None
+        self.env_proc = self.start_env()
+        try:
+            self.spin_until(lambda: episode_sub.get_publisher_count() >= 1, 60, "the env_node to be discovered")
+        except BaseException:
+            self.close()
+            raise
+        self.head = self.start_head()
+
+    def _start(self, name: str, cmd: list[str]) -> subprocess.Popen:
+        with open(self.log_dir / f"{name}.log", "a") as log:
+            return subprocess.Popen(cmd, env=self.env, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
+                                    start_new_session=True)
 
     def start_head(self) -> subprocess.Popen:
-        return subprocess.Popen(self.head_cmd, env=self.env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-                                start_new_session=True)
+        return self._start("head_node", self.head_cmd)
 
     def start_env(self) -> subprocess.Popen:
-        return subprocess.Popen(self.env_cmd, env=self.env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-                                start_new_session=True)
+        return self._start("env_node", self.env_cmd)
+
+    def log_tail(self, name: str, chars: int = 1500) -> str:
+        try:
+            return (self.log_dir / f"{name}.log").read_text(errors="replace")[-chars:]
+        except OSError:
+            return ""
+
+    def state(self) -> str:
+        """What the loop looks like now, for error messages: processes, results seen, node logs."""
+        def status(p: subprocess.Popen | None) -> str:
+            return "not started" if p is None else "running" if p.poll() is None else f"exited {p.returncode}"
+
+        lines = [f"domain {self.domain}; episodes received {len(self.episodes)}; "
+                 f"env_node {status(self.env_proc)}; head_node {status(self.head)}"]
+        for name in ("vkd/env_node", "vkd/head_node"):
+            if name in self.diagnostics:
+                d = self.diagnostics[name]
+                lines.append(f"{name} diagnostics: " + ", ".join(f"{k}={v}" for k, v in d.items() if k != "_message"))
+        for name in ("env_node", "head_node"):
+            lines.append(f"--- {name} log ({self.log_dir / (name + '.log')}):\n{self.log_tail(name)}")
+        self.keep_logs = True  # an error names these files: they stay
+        return "\n".join(lines)
 
     @staticmethod
     def kill(proc: subprocess.Popen, sig: int = signal.SIGKILL) -> None:
@@ -79,21 +118,29 @@ class RosLoop:
             self.diagnostics[s.name] = {kv.key: kv.value for kv in s.values} | {"_message": s.message}
 
     def spin_until(self, predicate, timeout: float, what: str) -> None:
+        """Spin the listener until ``predicate()``; a node that fails, or an env_node that finished without
+        ``predicate()`` becoming true within a few seconds, ends the wait early with the loop's state."""
         end = time.monotonic() + timeout
+        env_gone = None
         while time.monotonic() < end:
             if predicate():
                 return
             self.executor.spin_once(timeout_sec=0.05)
             for name, p in (("env_node", self.env_proc), ("head_node", self.head)):
-                if p.poll() not in (None, 0):
-                    raise VkdError(f"{name} exited with code {p.returncode}: {p.stderr.read()[-800:]}")
-        raise VkdError(f"timed out after {timeout:.0f} s waiting for {what}")
+                if p is not None and p.poll() not in (None, 0):
+                    raise VkdError(f"{name} exited with code {p.returncode} while waiting for {what}\n{self.state()}")
+            if self.env_proc.poll() == 0:
+                env_gone = env_gone or time.monotonic()
+                if time.monotonic() - env_gone > 5.0:
+                    raise VkdError(f"env_node finished, but {what} never arrived\n{self.state()}")
+        raise VkdError(f"timed out after {timeout:.0f} s waiting for {what}\n{self.state()}")
 
     def close(self) -> None:
-        for p in (self.env_proc, self.head):
+        procs = [p for p in (self.env_proc, self.head) if p is not None]
+        for p in procs:
             if p.poll() is None:
                 p.send_signal(signal.SIGINT)
-        for p in (self.env_proc, self.head):
+        for p in procs:
             try:
                 p.wait(timeout=15)
             except subprocess.TimeoutExpired:
@@ -103,6 +150,19 @@ class RosLoop:
         import rclpy
 
         rclpy.shutdown(context=self.context)
+        if not self.keep_logs:
+            shutil.rmtree(self.log_dir, ignore_errors=True)
+
+
+def private_domain() -> int:
+    """A ROS_DOMAIN_ID for a private loop: in 0..101, the range whose DDS ports stay below Linux's ephemeral ports.
+
+    Taken from the process id, and different from this shell's own ``ROS_DOMAIN_ID`` so a loop never
+    talks to the user's other nodes.
+    """
+    own = os.environ.get("ROS_DOMAIN_ID", "0")
+    domain = 51 + os.getpid() % 50
+    return domain if str(domain) != own else 51 + (domain - 50) % 50
 
 
 def evaluate_over_ros(env: str, head: str, teacher, head_checkpoint=None, episodes: int = 5, seed: int = 0,

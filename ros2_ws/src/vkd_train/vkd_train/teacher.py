@@ -15,9 +15,10 @@
 ``direct``: SB3 PPO with a NatureCNN CnnPolicy straight on the pixel env (4 stacked 84x84 frames).
 Hours per seed on 2 cores; it works, but the shipped teachers come from the staged route.
 
-Resumable: every finished stage/round is saved under ``<out>.work/`` (state teacher, student after
-each round, a JSON log); a rerun with the same arguments continues after the last finished step
-(DAgger data are re-collected with the saved student, not stored). The result is written with
+Resumable: every finished stage/round is saved under ``<out>.work/`` (state teacher; after each round
+the student, optimiser, random stream and that round's labelled frames; a JSON log); a rerun with
+the same arguments continues after the last finished step on the whole aggregate, as if never
+stopped (tested). The result is written with
 :func:`vkd_policy.policy.save_teacher` (frozen encoder + teacher head), atomically.
 """
 from __future__ import annotations
@@ -167,6 +168,27 @@ def train_student(student: Student, opt, obs: np.ndarray, logits: np.ndarray, up
     return total / updates
 
 
+def save_round_data(work: Path, r: int, obs: np.ndarray, logits: np.ndarray) -> None:
+    """One DAgger round's frames and teacher logits (compressed: frames are mostly background)."""
+    tmp = work / f"dagger_data{r:02d}.tmp.npz"
+    np.savez_compressed(tmp, obs=obs, logits=logits)
+    tmp.replace(work / f"dagger_data{r:02d}.npz")
+
+
+def load_rounds(work: Path, rounds: int) -> tuple[list, list, list[int]]:
+    """The aggregate of rounds ``0..rounds-1`` saved by :func:`save_round_data`, and the rounds missing."""
+    data_obs, data_logits, missing = [], [], []
+    for r in range(rounds):
+        path = work / f"dagger_data{r:02d}.npz"
+        if not path.is_file():
+            missing.append(r)
+            continue
+        with np.load(path) as data:
+            data_obs.append(data["obs"])
+            data_logits.append(data["logits"])
+    return data_obs, data_logits, missing
+
+
 def bootstrap(env: str, seed: int, teacher, work: Path, log: Log, rounds: int, updates: int) -> Student:
     n_actions = 2 if env == "cartpole" else 3
     torch.manual_seed(seed)
@@ -185,7 +207,14 @@ def bootstrap(env: str, seed: int, teacher, work: Path, log: Log, rounds: int, u
         best = Student(n_actions)
         best.load_state_dict(state["best"])
         start_round = int(state["round"]) + 1
-        log("bootstrap", status="resumed", round=start_round, best_check=best_score)
+        if "opt" in state:  # work dirs of vkd < 0.2 lack these; they resume with a fresh optimiser and stream
+            opt.load_state_dict(state["opt"])
+            rng.bit_generator.state = json.loads(state["rng"])
+        data_obs, data_logits, missing = load_rounds(work, start_round)
+        log("bootstrap", status="resumed", round=start_round, best_check=best_score, aggregate_frames=sum(map(len, data_obs)))
+        if missing:
+            log("bootstrap", status="warning", message=f"no saved data for rounds {missing} (an older work dir): "
+                "the aggregate continues without them")
         if best_score >= CHECK_TARGET[env]:
             return best
     for r in range(start_round, rounds):
@@ -203,7 +232,10 @@ def bootstrap(env: str, seed: int, teacher, work: Path, log: Log, rounds: int, u
             best_score = check["mean"]
             best = Student(n_actions)
             best.load_state_dict(student.state_dict())
-        torch.save({"round": r, "student": student.state_dict(), "best": best.state_dict(), "best_score": best_score},
+        # the round's data first, then the checkpoint that says the round is done (a resume needs both)
+        save_round_data(work, r, obs, logits)
+        torch.save({"round": r, "student": student.state_dict(), "best": best.state_dict(), "best_score": best_score,
+                    "opt": opt.state_dict(), "rng": json.dumps(rng.bit_generator.state)},
                    work / f"dagger_round{r:02d}.pt")
         log("bootstrap", round=r, frames=len(all_obs), loss=round(loss, 4), check_mean=round(check["mean"], 1),
             check_std=round(check["std"], 1), wall_s=round(time.perf_counter() - t0, 1))

@@ -1,0 +1,58 @@
+"""Teachers: a resumed DAgger bootstrap equals an uninterrupted one; shipped teachers evaluate deterministically."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from vkd_train.teacher import Log, bootstrap
+
+ROOT = Path(__file__).resolve().parents[1]
+VKD = str(Path(sys.executable).parent / "vkd")
+
+
+def _untrained_state_teacher():
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.env_util import make_vec_env
+
+    return PPO("MlpPolicy", make_vec_env("CartPole-v1", n_envs=1, seed=0), seed=0, device="cpu", n_steps=32, batch_size=32)
+
+
+def _round_state(work: Path, r: int) -> dict:
+    return torch.load(work / f"dagger_round{r:02d}.pt", weights_only=True)
+
+
+def test_a_resumed_bootstrap_continues_on_the_whole_aggregate_as_if_never_stopped(tmp_path):
+    teacher = _untrained_state_teacher()
+    whole = tmp_path / "whole"
+    bootstrap("cartpole", 3, teacher, whole, Log(whole / "log.jsonl"), rounds=2, updates=4)
+    parts = tmp_path / "parts"
+    bootstrap("cartpole", 3, teacher, parts, Log(parts / "log.jsonl"), rounds=1, updates=4)  # "stopped" after round 0
+    assert not (parts / "dagger_round01.pt").exists()
+    bootstrap("cartpole", 3, teacher, parts, Log(parts / "log.jsonl"), rounds=2, updates=4)  # resumed
+    a, b = _round_state(whole, 1), _round_state(parts, 1)
+    for key in a["student"]:
+        torch.testing.assert_close(a["student"][key], b["student"][key], rtol=0, atol=0)
+    assert a["rng"] == b["rng"]
+    resumed = [json.loads(line) for line in open(parts / "log.jsonl") if '"resumed"' in line]
+    with np.load(parts / "dagger_data00.npz") as round0:
+        assert resumed[-1]["aggregate_frames"] == len(round0["obs"]) > 0
+
+
+def test_vkd_evaluate_a_shipped_teacher_is_deterministic_and_reports_every_episode():
+    cmd = [VKD, "evaluate", "--policy", str(ROOT / "models/teachers/cartpole_seed1.pt"), "--env", "cartpole",
+           "--episodes", "3", "--seed", "5", "--json"]
+    runs = [subprocess.run(cmd, capture_output=True, text=True, timeout=300) for _ in range(2)]
+    for done in runs:
+        assert done.returncode == 0, done.stderr
+    first, second = (json.loads(done.stdout) for done in runs)
+    for result in (first, second):
+        for timing in ("wall_s", "steps_per_s"):  # timings: the only fields allowed to differ
+            result.pop(timing)
+    assert first == second
+    assert len(first["returns"]) == len(first["lengths"]) == 3
+    assert first["mean"] > 200  # a solved teacher, far above a random policy (~22)

@@ -89,3 +89,30 @@ def test_unknown_head_or_backend_is_refused():
         make_head("d4", 2)
     with pytest.raises(ValueError, match="backend"):
         make_head("angle", 2, backend="qiskit")
+
+
+def _on_lightning(head, features):
+    """The head's logits with its circuit run by PennyLane's lightning.qubit, sample by sample."""
+    with torch.no_grad():
+        z = torch.stack([torch.stack(list(head.qnode(x, head.weights))) for x in head.circuit_inputs(features)])
+        return head.readout(z.to(features.dtype))
+
+
+@pytest.mark.parametrize("kind", ["angle", "amplitude"])
+def test_inference_through_the_compiled_map_equals_the_training_path_and_follows_every_update(kind):
+    torch.manual_seed(5)
+    head = make_head(kind, 3).double()
+    features = torch.relu(torch.randn(6, 512, dtype=torch.float64))
+    opt = torch.optim.Adam(head.parameters(), lr=0.05)
+    for _ in range(3):
+        with torch.no_grad():
+            compiled = head(features)  # no gradients: the cached compiled map
+        trained = head(features)  # gradients: the structured circuit
+        torch.testing.assert_close(compiled, trained.detach(), rtol=0, atol=1e-12)
+        torch.testing.assert_close(compiled, _on_lightning(head, features), rtol=0, atol=1e-7)
+        trained.sum().backward()
+        opt.step()  # an in-place update: the next no-grad call must not reuse the old map
+        opt.zero_grad()
+    head.load_state_dict({k: v + 0.3 for k, v in head.state_dict().items()})
+    with torch.no_grad():
+        torch.testing.assert_close(head(features), _on_lightning(head, features), rtol=0, atol=1e-7)

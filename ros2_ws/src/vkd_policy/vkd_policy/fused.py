@@ -119,23 +119,28 @@ def _phase(x: torch.Tensor, rz: torch.Tensor, n: int) -> tuple[torch.Tensor, tor
     return x * torch.cos(phi), x * torch.sin(phi)
 
 
-def _tail(re: torch.Tensor, im: torch.Tensor, weights: torch.Tensor, n: int) -> torch.Tensor:
-    """CNOT ring, second layer's RY (its RZ cancels), final ring folded into the read-out."""
+def _evolve(re: torch.Tensor, im: torch.Tensor, weights: torch.Tensor, n: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """CNOT ring, then the second layer's RY (its RZ cancels): the states before the read-out."""
     perm = _ring(n)[0].to(re.device)
     both = torch.cat([re, im], dim=0).index_select(1, perm)
     both = _apply_ry_layer(both, weights[1, :, 0], n)
-    re, im = both.chunk(2, dim=0)
+    return both.chunk(2, dim=0)
+
+
+def _readout(re: torch.Tensor, im: torch.Tensor, n: int) -> torch.Tensor:
+    """<Z_q> with the final CNOT ring folded into the signs."""
     probs = re * re + im * im
     return probs @ _cached(_readout_signs(n), probs)
 
 
+def _tail(re: torch.Tensor, im: torch.Tensor, weights: torch.Tensor, n: int) -> torch.Tensor:
+    return _readout(*_evolve(re, im, weights, n), n)
+
+
 def angle_circuit(angles: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
     """<Z_q> of the angle circuit for angles [B, n] and weights [2, n, 2] -> [B, n]."""
-    B, n = angles.shape
-    half = (angles + weights[0, :, 0]) / 2  # RY(a) RY(theta) |0> = RY(theta + a) |0>
-    v = torch.stack([torch.cos(half), torch.sin(half)], dim=-1)  # [B, n, 2] real product state
-    h = n // 2
-    x = (_product(v[:, :h])[:, :, None] * _product(v[:, h:])[:, None, :]).reshape(B, -1)
+    n = angles.shape[1]
+    x = _embed_angles(angles, weights[0, :, 0])  # RY(a) RY(theta) |0> = RY(theta + a) |0>
     re, im = _phase(x, weights[0, :, 1], n)
     return _tail(re, im, weights, n)
 
@@ -146,3 +151,50 @@ def amplitude_circuit(state: torch.Tensor, weights: torch.Tensor) -> torch.Tenso
     x = _apply_ry_layer(state, weights[0, :, 0], n)
     re, im = _phase(x, weights[0, :, 1], n)
     return _tail(re, im, weights, n)
+
+
+# ----------------------------------------------------------------------------- inference
+# Without gradients, the whole input-independent part of a circuit is one fixed linear map W of
+# the embedded real state x (angle: after the embedding + first RY; amplitude: the state itself):
+# final state = x @ W, W = [Re | Im] of shape [2^n, 2^(n+1)], built by sending the basis states
+# through the same code as training. Then <Z> = |x @ W|^2 @ signs: three ops per batch instead of
+# ~30. W is cached per weights version (an optimiser step or load_state_dict bumps it).
+
+_COMPILED: dict = {}
+
+
+def compiled_map(kind: str, weights: torch.Tensor) -> torch.Tensor:
+    """W for ``kind`` (angle|amplitude) and these weights, cached until the weights change."""
+    key = (kind, weights.data_ptr(), weights._version, weights.dtype, weights.device, tuple(weights.shape))
+    hit = _COMPILED.get(key)
+    if hit is not None:
+        return hit[1]
+    n = weights.shape[1]
+    with torch.no_grad():
+        basis = torch.eye(2 ** n, dtype=weights.dtype, device=weights.device)
+        x = basis if kind == "angle" else _apply_ry_layer(basis, weights[0, :, 0], n)
+        re, im = _evolve(*_phase(x, weights[0, :, 1], n), weights, n)
+        w = torch.cat([re, im], dim=1).contiguous()
+    if len(_COMPILED) > 16:
+        _COMPILED.clear()
+    # the entry holds the weights' storage: while it exists, no other tensor can get that address,
+    # so (address, version) names these exact values
+    _COMPILED[key] = (weights.detach(), w)
+    return w
+
+
+def _embed_angles(angles: torch.Tensor, first_ry: torch.Tensor) -> torch.Tensor:
+    """The real product state RY(theta + a)|0...0> [B, 2^n] (the first layer's RY joins the embedding)."""
+    B, n = angles.shape
+    half = (angles + first_ry) / 2
+    v = torch.stack([torch.cos(half), torch.sin(half)], dim=-1)
+    h = n // 2
+    return (_product(v[:, :h])[:, :, None] * _product(v[:, h:])[:, None, :]).reshape(B, -1)
+
+
+def infer(kind: str, inputs: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+    """<Z_q> without gradients through the compiled map: angles [B, n] or states [B, 2^n] -> [B, n]."""
+    n = weights.shape[1]
+    x = _embed_angles(inputs, weights[0, :, 0]) if kind == "angle" else inputs
+    y = x @ compiled_map(kind, weights)
+    return _readout(y[:, : 2 ** n], y[:, 2 ** n:], n)

@@ -135,16 +135,29 @@ class VQCHead(nn.Module):
 
     def expectations(self, inputs: torch.Tensor) -> torch.Tensor:
         """<Z_q> for circuit inputs [B, .] -> [B, n_qubits], on this head's backend."""
-        weights = self.weights.to(inputs.dtype)
         if self.backend == "fused":
+            if not torch.is_grad_enabled() or not (inputs.requires_grad or self.weights.requires_grad):
+                # inference: the compiled map (cached per weights version), 3 ops instead of ~30
+                weights = self.weights if self.weights.dtype == inputs.dtype else self._weights_as(inputs.dtype)
+                return fused.infer(self.kind, inputs, weights)
             run = fused.angle_circuit if self.kind == "angle" else fused.amplitude_circuit
-            return run(inputs, weights)
+            return run(inputs, self.weights.to(inputs.dtype))
+        weights = self.weights.to(inputs.dtype)
         if self.backend == "default.qubit":
             return torch.stack(list(self.qnode(inputs, weights)), dim=-1).to(inputs.dtype)
         # lightning.qubit runs one circuit per sample anyway (and AmplitudeEmbedding does not
         # broadcast torch batches there, PennyLane issue 7325): loop explicitly.
         rows = [torch.stack(list(self.qnode(x, weights))) for x in inputs]
         return torch.stack(rows).to(inputs.dtype)
+
+    def _weights_as(self, dtype: torch.dtype) -> torch.Tensor:
+        """The weights in another dtype, converted once per weights version (the compiled map's cache key)."""
+        source = self.weights.detach()  # held below: its storage stays alive, so equal addresses mean the same values
+        cached = getattr(self, "_converted", None)
+        if (cached is None or cached[0].data_ptr() != source.data_ptr() or cached[1] != source._version
+                or cached[2].dtype != dtype):
+            self._converted = cached = (source, source._version, source.to(dtype))
+        return cached[2]
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
         inputs = self.circuit_inputs(features)

@@ -7,24 +7,47 @@ with exit code 0 and no traceback, and runs its own clean-up.
 """
 from __future__ import annotations
 
+import os
 from typing import Callable
 
 import rclpy
-from rclpy.executors import ExternalShutdownException
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+
+# ``rclpy.spin_once(node)`` adds the node to an executor and removes it again on every call, which
+# rebuilds the wait set each time; a lockstep loop calls it twice per step. Each node gets one
+# executor for its life instead. VKD_EXECUTOR=events selects rclpy's (experimental) EventsExecutor.
+EXECUTORS = ("single", "events")
+
+
+def node_executor(node):
+    """The executor that spins ``node`` (made once, the node added once)."""
+    executor = getattr(node, "_vkd_executor", None)
+    if executor is None:
+        kind = os.environ.get("VKD_EXECUTOR", "single")
+        if kind == "events":
+            from rclpy.experimental import EventsExecutor
+
+            executor = EventsExecutor(context=node.context)
+        else:
+            executor = SingleThreadedExecutor(context=node.context)
+        executor.add_node(node)
+        node._vkd_executor = executor
+    return executor
 
 
 def spin_until(node, done: Callable[[], bool] = lambda: False, period: float = 0.1) -> bool:
     """Spin ``node`` until ``done()`` or shutdown; returns True if it ended by shutdown."""
+    executor = node_executor(node)
     try:
-        while rclpy.ok() and not done():
-            rclpy.spin_once(node, timeout_sec=period)
+        while node.context.ok() and not done():
+            executor.spin_once(timeout_sec=period)
     except (KeyboardInterrupt, ExternalShutdownException):
         return True
     except Exception:  # noqa: BLE001 - only swallowed when the context is already shut down
-        if rclpy.ok():
+        if node.context.ok():
             raise
         return True
-    return not rclpy.ok()
+    return not node.context.ok()
 
 
 def publish_status(node, publisher, name: str, level: bytes, message: str, values: dict[str, str]) -> None:

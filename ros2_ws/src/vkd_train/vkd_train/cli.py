@@ -46,9 +46,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
-    p = sub.add_parser("teacher", help="train a visual teacher (direct pixel RL, or the staged route)")
-    p.add_argument("--env", choices=ENVS, required=True)
-    p.add_argument("--route", choices=("direct", "staged"), default="staged")
+    p = sub.add_parser("teacher", help="train a visual teacher (direct pixel RL, or the staged route)",
+                       description="Train a pixel teacher and save it as a vkd_policy checkpoint (frozen encoder + "
+                       "policy layer). Resumable: rerun the same command after an interruption.")
+    p.add_argument("--env", choices=ENVS, required=True, help="pixel environment")
+    p.add_argument("--route", choices=("direct", "staged"), default="staged",
+                   help="staged (default): state PPO -> DAgger bootstrap -> pixel PPO finetune; direct: pixel PPO only (hours)")
     p.add_argument("--out", required=True, help="checkpoint path to write (.pt); work files go to OUT.work/")
     _seed(p)
     p.add_argument("--rounds", type=int, default=6, help="staged: at most this many DAgger rounds (default 6)")
@@ -62,16 +65,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_target("vkd_train.teacher:run"))
 
     p = sub.add_parser("evaluate", help="evaluate a policy checkpoint in the pixel env (vectorised, greedy)")
-    p.add_argument("--policy", required=True)
-    p.add_argument("--env", choices=ENVS, required=True)
-    p.add_argument("--episodes", type=int, default=100)
+    p.add_argument("--policy", required=True, help="a teacher or head checkpoint (a head is composed with its teacher)")
+    p.add_argument("--env", choices=ENVS, required=True, help="pixel environment")
+    p.add_argument("--episodes", type=int, default=100, help="episodes; episode k is seeded SEED + k (default 100)")
     _seed(p)
     _json(p)
     p.set_defaults(func=_target("vkd_train.evaluation:run"))
 
     p = sub.add_parser("record", help="record teacher rollouts over ROS 2 into an MCAP bag")
-    p.add_argument("--teacher", required=True)
-    p.add_argument("--env", choices=ENVS, required=True)
+    p.add_argument("--teacher", required=True, help="teacher checkpoint that acts and labels every step")
+    p.add_argument("--env", choices=ENVS, required=True, help="pixel environment")
     p.add_argument("--episodes", type=int, default=10, help="episodes to record (ignored with --steps)")
     p.add_argument("--steps", type=int, default=None,
                    help="record whole episodes until at least this many steps (instead of --episodes)")
@@ -87,7 +90,7 @@ def build_parser() -> argparse.ArgumentParser:
                        ("play", "replay recorded observations onto the observation topic"),
                        ("repair", "rebuild index and metadata of a bag whose recorder was killed")):
         q = bag.add_parser(name, help=text)
-        q.add_argument("path")
+        q.add_argument("path", help="bag directory")
         if name == "info":
             _json(q)
         if name == "play":
@@ -97,7 +100,7 @@ def build_parser() -> argparse.ArgumentParser:
         q.set_defaults(func=_target(f"vkd_train.bag_tools:{name}"))
 
     p = sub.add_parser("agreement", help="action agreement and KL of a student against a recorded teacher")
-    p.add_argument("--bag", required=True)
+    p.add_argument("--bag", required=True, help="KD bag directory recorded by the teacher")
     p.add_argument("--policy", required=True, help="a head (composed with its teacher) or a teacher checkpoint")
     p.add_argument("--teacher", default=None, help="teacher checkpoint for a head (default: the one the head names)")
     _json(p)
@@ -107,17 +110,17 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Train a head on a KD dataset with L = T^2 KL(softmax(zT/T) || softmax(zS/T)), "
                        "evaluating the composed student in the pixel env; writes best.pt, final.pt, result.json.")
     p.add_argument("--bag", nargs="+", required=True, help="KD bag directories (one teacher)")
-    p.add_argument("--head", choices=HEADS, required=True)
+    p.add_argument("--head", choices=HEADS, required=True, help="head to train")
     p.add_argument("--budget", type=int, default=None, help="at most this many steps, whole episodes (default: all)")
     p.add_argument("--temperature", type=float, default=2.0, help="distillation temperature T (default 2)")
-    p.add_argument("--epochs", type=int, default=20)
-    p.add_argument("--batch-size", type=int, default=256)
+    p.add_argument("--epochs", type=int, default=20, help="passes over the dataset (default 20)")
+    p.add_argument("--batch-size", type=int, default=256, help="samples per Adam step (default 256)")
     p.add_argument("--lr", type=float, default=None, help="Adam learning rate of classical heads and the angle bottleneck (default 1e-3)")
     p.add_argument("--lr-circuit", type=float, default=None,
                    help="Adam learning rate of a VQC's rotation angles and read-out (default 1e-2)")
     _seed(p)
     p.add_argument("--eval-every", type=int, default=5, help="evaluate every K epochs (and at the end)")
-    p.add_argument("--eval-episodes", type=int, default=100)
+    p.add_argument("--eval-episodes", type=int, default=100, help="episodes per evaluation (default 100)")
     p.add_argument("--eval-seed", type=int, default=1_000_000, help="seed of evaluation episode 0")
     p.add_argument("--backend", choices=("fused", "default.qubit", "lightning.qubit"), default="fused",
                    help="VQC simulator (VQC heads only)")
@@ -128,9 +131,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--force", action="store_true", help="replace an existing result in --out")
     p.set_defaults(func=_target("vkd_train.distill:run"))
 
-    p = sub.add_parser("sweep", help="run a grid of distillations (resumable)")
-    p.add_argument("config")
-    p.add_argument("--executor", choices=("local", "ray"), default="local")
+    p = sub.add_parser("sweep", help="run a grid of distillations (resumable)",
+                       description="Run every run of a grid (envs x teacher seeds x heads x budgets x replicas) "
+                       "into one results folder. Rerun the same command to resume: finished runs are skipped, "
+                       "a crashed run is retried once and then listed in failures.json.")
+    p.add_argument("config", help="grid YAML, e.g. configs/paper_main.yaml")
+    p.add_argument("--executor", choices=("local", "ray"), default="local",
+                   help="local: a process pool on this machine (default); ray: Ray tasks (pip install ray)")
     p.add_argument("--jobs", type=int, default=1, help="parallel runs (local: processes)")
     p.add_argument("--ray-address", default=None, help="Ray cluster address (default: RAY_ADDRESS or a local Ray)")
     p.add_argument("--envs", nargs="+", choices=ENVS, default=None, help="only these envs of the grid")
@@ -138,7 +145,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_target("vkd_train.sweep:run"))
 
     p = sub.add_parser("report", help="tables (Markdown, CSV) and figures from a results folder")
-    p.add_argument("results_dir")
+    p.add_argument("results_dir", help="a sweep's results folder (runs/<name>), or any folder of result.json files")
     p.add_argument("--out", required=True, help="directory for report.md, tables (.md, .csv) and figures (.png)")
     p.set_defaults(func=_target("vkd_train.report:run"))
 
@@ -161,17 +168,17 @@ def build_parser() -> argparse.ArgumentParser:
     _json(q)
     q.set_defaults(func=_target("vkd_train.bench_dataset:run"))
     q = bench.add_parser("loop", help="lockstep steps/s and latency over ROS vs in-process")
-    q.add_argument("--env", choices=ENVS, default="cartpole")
+    q.add_argument("--env", choices=ENVS, default="cartpole", help="pixel environment (default cartpole)")
     q.add_argument("--steps", type=int, default=2000, help="steps measured per head over ROS")
     q.add_argument("--heads", nargs="+", default=["teacher", "d512", "d16", "d8", "angle", "amplitude"],
-                   choices=["teacher", *HEADS])
+                   choices=["teacher", *HEADS], help="heads to measure (default: all)")
     _seed(q)
     _json(q)
     q.set_defaults(func=_target("vkd_train.bench_loop:run"))
 
     p = sub.add_parser("demo", help="the whole pipeline at small scale (what `make demo` runs)")
     _seed(p)
-    p.add_argument("--env", choices=ENVS, default="cartpole")
+    p.add_argument("--env", choices=ENVS, default="cartpole", help="pixel environment (default cartpole)")
     p.add_argument("--teacher", default=None, help="teacher checkpoint (default: the shipped seed-0 teacher)")
     p.add_argument("--episodes", type=int, default=6, help="teacher episodes to record")
     p.add_argument("--epochs", type=int, default=10, help="distillation epochs per head")

@@ -53,3 +53,29 @@ def test_sweep_runs_the_grid_resumes_and_reports_failures_then_report_tables(tmp
     assert "| 4875 |" in t3 and "| 4163 |" in t3
     assert (out / "budget.png").stat().st_size > 10_000 and (out / "tradeoff.png").stat().st_size > 10_000
     assert (out / "table2.csv").read_text().startswith("env,head,n,selected_mean")
+
+
+@pytest.mark.slow
+def test_the_ray_executor_on_a_local_ray_gives_the_local_pool_s_results(tmp_path):
+    import torch
+
+    home = make_models(tmp_path / "home", env="cartpole", seed=0)
+    results = {}
+    for executor in ("local", "ray"):
+        cfg = {"envs": ["cartpole"], "teacher_seeds": [0], "heads": ["d8", "angle"], "budgets": ["full"],
+               "replicas": [0], "teachers": str(home / "models/teachers/{env}_seed{teacher_seed}.pt"),
+               "bags": str(tmp_path / "bags/{env}_seed{teacher_seed}"), "record": {"steps": 150, "seed": 0},
+               "distill": {"epochs": 2, "eval_every": 1, "eval_episodes": 4}, "out": str(tmp_path / executor)}
+        conf = tmp_path / f"{executor}.yaml"
+        conf.write_text(yaml.safe_dump(cfg))
+        done = subprocess.run([VKD, "sweep", str(conf), "--executor", executor, "--jobs", "2"],
+                              capture_output=True, text=True, timeout=900)
+        assert done.returncode == 0, done.stdout + done.stderr
+        results[executor] = {}
+        for path in (tmp_path / executor).rglob("result.json"):
+            r = json.loads(path.read_text())
+            weights = torch.load(path.parent / "final.pt", weights_only=True)["head"]
+            results[executor][str(path.parent.relative_to(tmp_path / executor))] = (
+                r["selected"], r["final"], [e["returns"] for e in r["evaluations"]],
+                {k: v.tolist() for k, v in weights.items()})
+    assert len(results["ray"]) == 2 and results["ray"] == results["local"]

@@ -9,7 +9,8 @@ so rerunning the same command resumes. A run that fails is retried once, then li
 
 ``local`` runs the runs in a process pool of ``--jobs`` workers; ``ray`` submits the same runs as
 Ray tasks (``ray.init(address=...)`` from ``--ray-address`` or ``RAY_ADDRESS``, else a local Ray
-instance), for a cluster. Ray is optional: ``pip install ray==2.60.0``.
+instance as wide as ``--jobs``), for a cluster. Ray is optional for users (``pip install ray==2.60.0``;
+``make setup`` installs it, and a test checks that it gives the local pool's results).
 """
 from __future__ import annotations
 
@@ -146,18 +147,30 @@ def execute(runs: list[Run], cfg: dict, executor: str, jobs: int, ray_address: s
         import ray
     except ImportError:
         raise VkdError("--executor ray needs Ray", "pip install ray==2.60.0 (or use --executor local)") from None
-    ray.init(address=ray_address or os.environ.get("RAY_ADDRESS"), ignore_reinit_error=True)
-    task = ray.remote(num_cpus=1)(_attempt)
-    pending = {task.remote(r, cfg): (r, 0) for r in runs}
-    while pending:
-        done, _ = ray.wait(list(pending), num_returns=1)
-        ref = done[0]
-        run, tries = pending.pop(ref)
-        status = ray.get(ref)
-        if status["status"] == "failed" and tries == 0:
-            pending[task.remote(run, cfg)] = (run, 1)
-            continue
-        yield status
+    address = ray_address or os.environ.get("RAY_ADDRESS")
+    started_here = not ray.is_initialized()
+    if address:
+        ray.init(address=address, ignore_reinit_error=True, log_to_driver=False)
+    else:  # a local Ray instance, as wide as --jobs
+        ray.init(num_cpus=max(1, jobs), ignore_reinit_error=True, include_dashboard=False, log_to_driver=False)
+    try:
+        task = ray.remote(num_cpus=1, max_retries=0)(_attempt)
+        pending = {task.remote(r, cfg): (r, 0) for r in runs}
+        while pending:
+            done, _ = ray.wait(list(pending), num_returns=1)
+            ref = done[0]
+            run, tries = pending.pop(ref)
+            try:
+                status = ray.get(ref)
+            except Exception as error:  # noqa: BLE001 - a worker that died: reported like a failed run
+                status = {"run": run.__dict__, "status": "failed", "error": f"ray: {type(error).__name__}: {error}"}
+            if status["status"] == "failed" and tries == 0:
+                pending[task.remote(run, cfg)] = (run, 1)
+                continue
+            yield status
+    finally:
+        if started_here:
+            ray.shutdown()
 
 
 def run(args: argparse.Namespace) -> int:

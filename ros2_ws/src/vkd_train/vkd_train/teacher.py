@@ -295,9 +295,15 @@ def run(args: argparse.Namespace) -> int:
               "updates": args.updates, "finetune_steps": args.finetune_steps, "direct_steps": args.direct_steps}
     config["preprocess"] = PREPROCESS
     saved = work / "config.json"
-    if saved.is_file() and json.loads(saved.read_text()) != config:
-        raise VkdError(f"{work} holds a run with another configuration ({saved.read_text().strip()})",
-                       f"rerun with the same arguments to resume, or remove {work} to start over")
+    # --rounds and --finetune-steps only bound what is still to come: a resume may raise them
+    # (e.g. more DAgger rounds for a seed that missed its target); everything else must match.
+    growable = ("rounds", "finetune_steps")
+    if saved.is_file():
+        before = json.loads(saved.read_text())
+        if {k: v for k, v in before.items() if k not in growable} != {k: v for k, v in config.items() if k not in growable}:
+            raise VkdError(f"{work} holds a run with another configuration ({saved.read_text().strip()})",
+                           f"rerun with the same arguments to resume (only --rounds and --finetune-steps may change), "
+                           f"or remove {work} to start over")
     work.mkdir(parents=True, exist_ok=True)
     saved.write_text(json.dumps(config))
     log("start", **config)

@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 import torch
 
 from vkd_train.teacher import Log, bootstrap
@@ -56,3 +57,21 @@ def test_vkd_evaluate_a_shipped_teacher_is_deterministic_and_reports_every_episo
     assert first == second
     assert len(first["returns"]) == len(first["lengths"]) == 3
     assert first["mean"] > 200  # a solved teacher, far above a random policy (~22)
+
+
+@pytest.mark.slow
+def test_the_direct_route_trains_from_pixels_and_exports_a_loadable_teacher(tmp_path):
+    from vkd_policy import load_policy
+
+    out = tmp_path / "direct.pt"
+    done = subprocess.run([VKD, "teacher", "--env", "cartpole", "--route", "direct", "--direct-steps", "1024",
+                           "--seed", "0", "--out", str(out), "--threads", "1"], capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
+    events = [json.loads(line) for line in open(str(out) + ".work/log.jsonl")]
+    assert [e["env_steps"] for e in events if e["event"] == "finetune"] == [1024]  # the pixel PPO ran
+    policy = load_policy(out)
+    obs = np.zeros((3, 4, 84, 84), dtype=np.uint8)
+    assert policy.logits(obs).shape == (3, 2) and policy.metadata["env_id"] == "vkd/CartPolePixels-v0"
+    again = subprocess.run([VKD, "teacher", "--env", "cartpole", "--route", "direct", "--out", str(out)],
+                           capture_output=True, text=True, timeout=60)
+    assert again.returncode == 2 and "already exists" in again.stderr and "Traceback" not in again.stderr

@@ -68,10 +68,20 @@ def test_the_direct_route_trains_from_pixels_and_exports_a_loadable_teacher(tmp_
                            "--seed", "0", "--out", str(out), "--threads", "1"], capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
     events = [json.loads(line) for line in open(str(out) + ".work/log.jsonl")]
-    assert [e["env_steps"] for e in events if e["event"] == "finetune"] == [1024]  # the pixel PPO ran
+    assert [e["env_steps"] for e in events if e["event"] == "direct"] == [1024]  # the pixel PPO ran
+    saved = list(Path(str(out) + ".work").glob("direct_ppo_*.zip"))
+    assert len(saved) == 1  # its resumable checkpoint
     policy = load_policy(out)
     obs = np.zeros((3, 4, 84, 84), dtype=np.uint8)
     assert policy.logits(obs).shape == (3, 2) and policy.metadata["env_id"] == "vkd/CartPolePixels-v0"
     again = subprocess.run([VKD, "teacher", "--env", "cartpole", "--route", "direct", "--out", str(out)],
                            capture_output=True, text=True, timeout=60)
     assert again.returncode == 2 and "already exists" in again.stderr and "Traceback" not in again.stderr
+    # a longer run resumes from the saved PPO model instead of starting over
+    longer = subprocess.run([VKD, "teacher", "--env", "cartpole", "--route", "direct", "--direct-steps", "2048",
+                             "--seed", "0", "--out", str(out), "--threads", "1", "--force"],
+                            capture_output=True, text=True, timeout=600)
+    assert longer.returncode == 0, longer.stdout[-2000:] + longer.stderr[-2000:]
+    events = [json.loads(line) for line in open(str(out) + ".work/log.jsonl")]
+    assert any(e["event"] == "direct" and e.get("status") == "resumed" and e["env_steps_done"] == 1024 for e in events)
+    assert [e["env_steps"] for e in events if e["event"] == "direct" and "env_steps" in e] == [1024, 2048]

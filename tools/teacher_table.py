@@ -19,7 +19,7 @@ for env in ("cartpole", "acrobot"):
             # from the first start of this configuration (an abandoned earlier configuration does not count)
             first = next(i for i, e in enumerate(events) if e["event"] == "start" and e.get("preprocess") == c.get("preprocess"))
             events = events[first:]
-            wall = sum(e.get("wall_s", 0.0) for e in events if e["event"] in ("state_teacher", "bootstrap", "finetune")
+            wall = sum(e.get("wall_s", 0.0) for e in events if e["event"] in ("state_teacher", "bootstrap", "finetune", "direct")
                        and e.get("status") != "resumed")
         rows.append((c["seed"], c["route"], c["env_steps"], wall, c["eval_mean"], c["eval_std"]))
     if not rows:

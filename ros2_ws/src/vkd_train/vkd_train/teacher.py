@@ -35,7 +35,7 @@ import torch.nn.functional as F
 from vkd_env.envs import ENV_IDS, THRESHOLDS
 from vkd_env.errors import VkdError
 from vkd_env.vector import PixelBatch
-from vkd_policy.encoder import NatureCNN
+from vkd_policy.encoder import NatureCNN, state_sha256
 from vkd_policy.heads import TeacherHead
 from vkd_policy.policy import save_teacher
 from vkd_train.evaluation import evaluate
@@ -54,23 +54,35 @@ STATE_PPO = {
 CHECK_TARGET = {"cartpole": 495.0, "acrobot": -90.0}
 
 
-def tqdm_callback(total: int, desc: str):
-    """An SB3 callback showing a tqdm bar of env steps (SB3's own bar needs rich as well)."""
+def tqdm_callback(total: int, desc: str, save_to: Path | None = None, save_every: int = 0):
+    """An SB3 callback showing a tqdm bar of env steps (SB3's own bar needs rich as well), and
+    saving the model to ``save_to`` (atomically) every ``save_every`` steps, for resuming."""
     from stable_baselines3.common.callbacks import BaseCallback
     from tqdm import tqdm
 
     class Bar(BaseCallback):
         def _on_training_start(self):
-            self.bar = tqdm(total=total, desc=desc, unit="step", mininterval=2.0)
+            self.bar = tqdm(total=total, desc=desc, unit="step", mininterval=2.0, initial=min(self.num_timesteps, total))
+            self.saved_at = self.num_timesteps
+
+        def _save(self):
+            tmp = save_to.with_name(save_to.stem + ".tmp.zip")
+            self.model.save(tmp)
+            tmp.replace(save_to)
+            self.saved_at = self.num_timesteps
 
         def _on_step(self):
             self.bar.n = min(self.num_timesteps, total)
             self.bar.refresh() if self.n_calls % 64 == 0 else None
+            if save_to is not None and save_every and self.num_timesteps - self.saved_at >= save_every:
+                self._save()
             return True
 
         def _on_training_end(self):
             self.bar.n = min(self.num_timesteps, total)
             self.bar.close()
+            if save_to is not None:
+                self._save()
 
     return Bar()
 
@@ -244,8 +256,11 @@ def bootstrap(env: str, seed: int, teacher, work: Path, log: Log, rounds: int, u
     return best
 
 
-def finetune(env: str, seed: int, student: Student, steps: int, log: Log) -> Student:
-    """PPO in the pixel env from the bootstrapped student (SB3, custom NatureCNN extractor)."""
+def finetune(env: str, seed: int, student: Student, steps: int, log: Log, work: Path | None = None,
+             stage: str = "finetune") -> Student:
+    """PPO in the pixel env from ``student`` (SB3, custom NatureCNN extractor). With ``work``, the
+    PPO model is saved every 10 240 steps to ``work/<stage>_ppo_<start>.zip`` (``start``: a hash of
+    the student it started from) and a rerun continues from it."""
     from stable_baselines3 import PPO
     from stable_baselines3.common.env_util import make_vec_env
     from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
@@ -262,26 +277,39 @@ def finetune(env: str, seed: int, student: Student, steps: int, log: Log) -> Stu
 
     vkd_env.register()
     venv = make_vec_env(ENV_IDS[env], n_envs=8, seed=seed)
-    model = PPO("CnnPolicy", venv, seed=seed, device="cpu", verbose=0, n_steps=128, batch_size=256, n_epochs=4,
-                learning_rate=1e-4, clip_range=0.1, ent_coef=0.0,
-                policy_kwargs=dict(features_extractor_class=Extractor, normalize_images=False, net_arch=[]))
-    model.policy.features_extractor.net.load_state_dict(student.encoder.state_dict())
-    model.policy.action_net.load_state_dict(student.head.action_net.state_dict())
-    start = time.perf_counter()
-    model.learn(steps, callback=tqdm_callback(steps, "pixel PPO"))
+    # the saved model belongs to the student it started from (a later run with more DAgger rounds
+    # finetunes another student and must not pick this one up)
+    start_id = state_sha256(student.state_dict())[:12]
+    saved = work / f"{stage}_ppo_{start_id}.zip" if work is not None else None
+    if saved is not None and saved.is_file():
+        model = PPO.load(saved, env=venv, device="cpu",
+                         custom_objects={"policy_kwargs": dict(features_extractor_class=Extractor,
+                                                               normalize_images=False, net_arch=[])})
+        log(stage, status="resumed", env_steps_done=int(model.num_timesteps))
+    else:
+        model = PPO("CnnPolicy", venv, seed=seed, device="cpu", verbose=0, n_steps=128, batch_size=256, n_epochs=4,
+                    learning_rate=1e-4, clip_range=0.1, ent_coef=0.0,
+                    policy_kwargs=dict(features_extractor_class=Extractor, normalize_images=False, net_arch=[]))
+        model.policy.features_extractor.net.load_state_dict(student.encoder.state_dict())
+        model.policy.action_net.load_state_dict(student.head.action_net.state_dict())
+    start, done_before = time.perf_counter(), int(model.num_timesteps)
+    remaining = max(0, steps - done_before)
+    if remaining:
+        model.learn(remaining, callback=tqdm_callback(steps, f"pixel PPO ({stage})", saved, 10_240),
+                    reset_num_timesteps=False)
     tuned = Student(student.head.action_net.out_features)
     tuned.encoder.load_state_dict(model.policy.features_extractor.net.state_dict())
     tuned.head.action_net.load_state_dict(model.policy.action_net.state_dict())
-    log("finetune", env_steps=steps, wall_s=round(time.perf_counter() - start, 1),
-        steps_per_s=round(steps / (time.perf_counter() - start), 1))
+    wall = time.perf_counter() - start
+    log(stage, env_steps=steps, wall_s=round(wall, 1), steps_per_s=round((steps - done_before) / max(wall, 1e-9), 1))
     return tuned
 
 
-def direct(env: str, seed: int, steps: int, log: Log) -> Student:
-    """Online visual RL from pixels: SB3 PPO CnnPolicy (NatureCNN, 512 features)."""
+def direct(env: str, seed: int, steps: int, log: Log, work: Path | None = None) -> Student:
+    """Online visual RL from pixels: SB3 PPO CnnPolicy (NatureCNN, 512 features), resumable."""
+    torch.manual_seed(seed)  # before the student exists: its initial weights (and their hash) follow the seed
     student = Student(2 if env == "cartpole" else 3)
-    torch.manual_seed(seed)
-    return finetune(env, seed, student, steps, log)
+    return finetune(env, seed, student, steps, log, work, stage="direct")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -295,14 +323,14 @@ def run(args: argparse.Namespace) -> int:
               "updates": args.updates, "finetune_steps": args.finetune_steps, "direct_steps": args.direct_steps}
     config["preprocess"] = PREPROCESS
     saved = work / "config.json"
-    # --rounds and --finetune-steps only bound what is still to come: a resume may raise them
-    # (e.g. more DAgger rounds for a seed that missed its target); everything else must match.
-    growable = ("rounds", "finetune_steps")
+    # --rounds, --finetune-steps and --direct-steps only bound what is still to come: a resume may
+    # raise them (e.g. more DAgger rounds for a seed that missed its target); the rest must match.
+    growable = ("rounds", "finetune_steps", "direct_steps")
     if saved.is_file():
         before = json.loads(saved.read_text())
         if {k: v for k, v in before.items() if k not in growable} != {k: v for k, v in config.items() if k not in growable}:
             raise VkdError(f"{work} holds a run with another configuration ({saved.read_text().strip()})",
-                           f"rerun with the same arguments to resume (only --rounds and --finetune-steps may change), "
+                           f"rerun with the same arguments to resume (only --rounds, --finetune-steps and --direct-steps may change), "
                            f"or remove {work} to start over")
     work.mkdir(parents=True, exist_ok=True)
     saved.write_text(json.dumps(config))
@@ -316,7 +344,7 @@ def run(args: argparse.Namespace) -> int:
         env_steps += 8000 + 5000 * max(rounds_done - 1, 0)
         check = evaluate(student.act, args.env, episodes=20, seed=20_000 + args.seed)
         if check["mean"] < CHECK_TARGET[args.env] and args.finetune_steps > 0:
-            tuned = finetune(args.env, args.seed, student, args.finetune_steps, log)
+            tuned = finetune(args.env, args.seed, student, args.finetune_steps, log, work)
             env_steps += args.finetune_steps
             check_t = evaluate(tuned.act, args.env, episodes=20, seed=20_000 + args.seed)
             log("finetune_check", before=check["mean"], after=check_t["mean"])
@@ -326,12 +354,12 @@ def run(args: argparse.Namespace) -> int:
             log("finetune", status="skipped", reason=f"bootstrap check {check['mean']:.1f} already >= {CHECK_TARGET[args.env]}"
                 if check["mean"] >= CHECK_TARGET[args.env] else "--finetune-steps 0")
     else:
-        student = direct(args.env, args.seed, args.direct_steps, log)
+        student = direct(args.env, args.seed, args.direct_steps, log, work)
         env_steps += args.direct_steps
     final = evaluate(student.act, args.env, episodes=100, seed=args.eval_seed, progress=True, desc="final evaluation")
     # wall time of the whole training, earlier (resumed) runs included: the stages' own times
     earlier = [json.loads(line) for line in open(work / "log.jsonl")]
-    wall = sum(e.get("wall_s", 0.0) for e in earlier if e["event"] in ("state_teacher", "bootstrap", "finetune")
+    wall = sum(e.get("wall_s", 0.0) for e in earlier if e["event"] in ("state_teacher", "bootstrap", "finetune", "direct")
                and e.get("status") != "resumed") + final["wall_s"]
     config.update(env_steps=env_steps, wall_s=round(wall, 1), eval_mean=final["mean"], eval_std=final["std"],
                   eval_seed=args.eval_seed, threads=args.threads)

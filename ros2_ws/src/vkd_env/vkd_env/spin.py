@@ -15,15 +15,19 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 
 # ``rclpy.spin_once(node)`` adds the node to an executor and removes it again on every call, which
 # rebuilds the wait set each time; a lockstep loop calls it twice per step. Each node gets one
-# executor for its life instead. VKD_EXECUTOR=events selects rclpy's (experimental) EventsExecutor.
-EXECUTORS = ("single", "events")
+# executor for its life instead: rclpy's EventsExecutor (C++, event queue, no wait-set rebuild;
+# `vkd bench loop`, angle head, paired runs: 489 vs 435 and 393 vs 369 steps/s against the
+# SingleThreadedExecutor). It is marked experimental in rclpy: VKD_EXECUTOR=single switches back.
+EXECUTORS = ("events", "single")
 
 
 def node_executor(node):
     """The executor that spins ``node`` (made once, the node added once)."""
     executor = getattr(node, "_vkd_executor", None)
     if executor is None:
-        kind = os.environ.get("VKD_EXECUTOR", "single")
+        kind = os.environ.get("VKD_EXECUTOR", "events")
+        if kind not in EXECUTORS:
+            raise ValueError(f"VKD_EXECUTOR={kind!r}: expected one of {', '.join(EXECUTORS)}")
         if kind == "events":
             from rclpy.experimental import EventsExecutor
 

@@ -155,10 +155,11 @@ class RosLoop:
 
 
 def private_domain() -> int:
-    """A ROS_DOMAIN_ID for a private loop: in 0..101, the range whose DDS ports stay below Linux's ephemeral ports.
+    """A ROS_DOMAIN_ID for a private loop, in 51..100.
 
-    Taken from the process id, and different from this shell's own ``ROS_DOMAIN_ID`` so a loop never
-    talks to the user's other nodes.
+    Inside 0..101, the range whose DDS ports stay below Linux's ephemeral ports; taken from the
+    process id, and never this shell's own ``ROS_DOMAIN_ID``, so a loop does not talk to the
+    user's other nodes.
     """
     own = os.environ.get("ROS_DOMAIN_ID", "0")
     domain = 51 + os.getpid() % 50

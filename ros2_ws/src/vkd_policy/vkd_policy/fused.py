@@ -37,33 +37,6 @@ LAYERS = 2
 torch.set_flush_denormal(True)
 
 
-def _keep_freed_memory() -> bool:
-    """Stop glibc from returning every freed megabyte to the OS.
-
-    A training step allocates and frees tens of 0.5-2 MB tensors; above glibc's mmap threshold each
-    one is a fresh mapping whose pages fault in again on first touch, so elementwise ops on them
-    ran at a fraction of memory speed (profiled: a [256, 1024] float multiply took ~0.4 ms). With
-    the thresholds raised they are reused from the heap. Linux/glibc only; elsewhere a no-op.
-    ``VKD_MALLOC=default`` leaves glibc alone (for A/B measurements).
-    """
-    import ctypes
-    import ctypes.util
-    import os
-    import sys
-
-    if not sys.platform.startswith("linux") or os.environ.get("VKD_MALLOC") == "default":
-        return False
-    try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-        M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
-        return bool(libc.mallopt(M_MMAP_THRESHOLD, 256 * 2 ** 20)) and bool(libc.mallopt(M_TRIM_THRESHOLD, 1024 * 2 ** 20))
-    except (OSError, AttributeError):
-        return False
-
-
-MALLOC_TUNED = _keep_freed_memory()
-
-
 @lru_cache(maxsize=None)
 def _ring(n: int) -> tuple[torch.Tensor, torch.Tensor]:
     """(perm, image) of the CNOT ring CNOT(0,1), ..., CNOT(n-1,0) on basis labels:

@@ -60,10 +60,15 @@ def test_vkd_evaluate_a_shipped_teacher_is_deterministic_and_reports_every_episo
 
 
 @pytest.mark.slow
-def test_the_direct_route_trains_from_pixels_and_exports_a_loadable_teacher(tmp_path):
+def test_the_direct_route_trains_from_pixels_on_both_envs_and_exports_loadable_teachers(tmp_path):
     from vkd_policy import load_policy
 
     out = tmp_path / "direct.pt"
+    acrobot = subprocess.run([VKD, "teacher", "--env", "acrobot", "--route", "direct", "--direct-steps", "1024",
+                              "--seed", "0", "--out", str(tmp_path / "acrobot.pt"), "--threads", "1"],
+                             capture_output=True, text=True, timeout=600)
+    assert acrobot.returncode == 0, acrobot.stdout[-2000:] + acrobot.stderr[-2000:]
+    assert load_policy(tmp_path / "acrobot.pt").logits(np.zeros((1, 4, 84, 84), np.uint8)).shape == (1, 3)
     done = subprocess.run([VKD, "teacher", "--env", "cartpole", "--route", "direct", "--direct-steps", "1024",
                            "--seed", "0", "--out", str(out), "--threads", "1"], capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]

@@ -111,7 +111,7 @@ class RosLoop:
 
     def _on_episode(self, msg) -> None:
         for s in msg.status:
-            self.episodes.append({kv.key: kv.value for kv in s.values})
+            self.episodes.append({kv.key: kv.value for kv in s.values} | {"_received": time.monotonic()})
 
     def _on_diag(self, msg) -> None:
         for s in msg.status:
@@ -191,7 +191,14 @@ def evaluate_over_ros(env: str, head: str, teacher, head_checkpoint=None, episod
         if bar is not None:
             bar.close()
         loop.close()
-    returns = [float(e["return"]) for e in sorted(loop.episodes, key=lambda e: int(e["episode"]))]
-    steps = sum(int(e["length"]) for e in loop.episodes)
+    ordered = sorted(loop.episodes, key=lambda e: int(e["episode"]))
+    returns = [float(e["return"]) for e in ordered]
+    steps = sum(int(e["length"]) for e in ordered)
+    # the loop's own speed: the episodes after the first, between the first's end and the last's (the
+    # first also holds both nodes' start-up and discovery); with one episode, all of it
+    if len(ordered) >= 2 and ordered[-1]["_received"] > ordered[0]["_received"]:
+        rate = sum(int(e["length"]) for e in ordered[1:]) / (ordered[-1]["_received"] - ordered[0]["_received"])
+    else:
+        rate = steps / wall
     return {"returns": returns, "mean": sum(returns) / len(returns), "steps": steps, "wall_s": wall,
-            "steps_per_s": steps / wall}
+            "steps_per_s": rate}

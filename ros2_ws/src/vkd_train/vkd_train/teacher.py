@@ -219,7 +219,7 @@ def bootstrap(env: str, seed: int, teacher, work: Path, log: Log, rounds: int, u
         best = Student(n_actions)
         best.load_state_dict(state["best"])
         start_round = int(state["round"]) + 1
-        if "opt" in state:  # work dirs of vkd < 0.2 lack these; they resume with a fresh optimiser and stream
+        if "opt" in state:  # older work dirs lack these; they resume with a fresh optimiser and random stream
             opt.load_state_dict(state["opt"])
             rng.bit_generator.state = json.loads(state["rng"])
         data_obs, data_logits, missing = load_rounds(work, start_round)

@@ -27,6 +27,10 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+# imported with this module, not on first use: raster reads the C source at its import, so the C a
+# process compiles always matches the Python it started with (a lazy import could read a newer file)
+from vkd_env import raster
+
 FRAME = 84
 WHITE = 255.0
 
@@ -329,8 +333,6 @@ class Kernels:
     numpy scenes below draw with the numpy primitives above, the same rules, as the fallback."""
 
     def __init__(self, use_c: bool = True):
-        from vkd_env import raster
-
         self.lib = raster.load() if use_c else None
 
     @property

@@ -50,6 +50,13 @@ def home(tmp_path):
     return make_models(tmp_path, env="acrobot", heads=("d8", "amplitude"))
 
 
+def _spin_for(loop: RosLoop, seconds: float) -> None:
+    """Keep the listener spinning for a while (not ``loop.spin_until``: it stops at a killed node)."""
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        loop.executor.spin_once(timeout_sec=0.05)
+
+
 def _loop(home, head="d8", episodes=0, seed=0):
     os.environ["VKD_HOME"] = str(home)
     return RosLoop("acrobot", head, home / "models/teachers/acrobot_seed0.pt", None, seed=seed, episodes=episodes)
@@ -87,13 +94,9 @@ def test_head_node_killed_and_restarted_the_env_waits_and_continues(home):
         loop.spin_until(lambda: watch.steps() >= 50, 60, "50 steps")
         loop.kill(loop.head, signal.SIGKILL)  # the node itself, not only `ros2 run`
         loop.head.wait(timeout=10)
-        settle = time.monotonic() + 0.5  # an action already on the wire may still land
-        while time.monotonic() < settle:
-            loop.executor.spin_once(timeout_sec=0.05)
+        _spin_for(loop, 0.5)  # an action already on the wire may still land
         frozen = watch.steps()
-        end = time.monotonic() + 2.0
-        while time.monotonic() < end:
-            loop.executor.spin_once(timeout_sec=0.05)
+        _spin_for(loop, 2.0)
         assert watch.steps() == frozen, "the env advanced without a policy"
         loop.head = loop.start_head()
         loop.spin_until(lambda: watch.steps() >= frozen + 50, 90, "50 steps after the restart")

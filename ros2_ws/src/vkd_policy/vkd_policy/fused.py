@@ -146,6 +146,15 @@ def _readout(y: torch.Tensor, n: int) -> torch.Tensor:
     return (y * y) @ _cached(_doubled_readout_signs(n), y)
 
 
+def _embed_angles(angles: torch.Tensor, first_ry: torch.Tensor) -> torch.Tensor:
+    """The real product state RY(theta + a)|0...0> [B, 2^n] (the first layer's RY joins the embedding)."""
+    B, n = angles.shape
+    half = (angles + first_ry) / 2
+    v = torch.stack([torch.cos(half), torch.sin(half)], dim=-1)
+    h = n // 2
+    return (_product(v[:, :h])[:, :, None] * _product(v[:, h:])[:, None, :]).reshape(B, -1)
+
+
 def angle_circuit(angles: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
     """<Z_q> of the angle circuit for angles [B, n] and weights [2, n, 2] -> [B, n]."""
     n = angles.shape[1]
@@ -187,15 +196,6 @@ def compiled_map(kind: str, weights: torch.Tensor) -> torch.Tensor:
     # so (address, version) names these exact values
     _COMPILED[key] = (weights.detach(), w)
     return w
-
-
-def _embed_angles(angles: torch.Tensor, first_ry: torch.Tensor) -> torch.Tensor:
-    """The real product state RY(theta + a)|0...0> [B, 2^n] (the first layer's RY joins the embedding)."""
-    B, n = angles.shape
-    half = (angles + first_ry) / 2
-    v = torch.stack([torch.cos(half), torch.sin(half)], dim=-1)
-    h = n // 2
-    return (_product(v[:, :h])[:, :, None] * _product(v[:, h:])[:, None, :]).reshape(B, -1)
 
 
 def infer(kind: str, inputs: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:

@@ -115,11 +115,13 @@ def _wait_steps(out: Path, minimum_bytes: int, timeout: float = 60):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
-def test_a_signal_mid_episode_leaves_a_closed_readable_bag(procs, teacher, tmp_path, sig):
+def test_signals_mid_episode_leave_a_closed_readable_bag(procs, teacher, tmp_path, sig):
     out = tmp_path / "sig"
     rec, _ = _start_pair(procs, teacher, out, 200, 40 + int(sig))
     _wait_steps(out, 200_000)
-    rec.send_signal(sig)
+    for _ in range(30):  # an impatient user: the signals keep coming while the bag is being closed
+        rec.send_signal(sig)
+        time.sleep(0.005)
     log, _ = rec.communicate(timeout=30)
     assert rec.returncode == 0, log
     assert (out / "metadata.yaml").is_file()
@@ -128,6 +130,22 @@ def test_a_signal_mid_episode_leaves_a_closed_readable_bag(procs, teacher, tmp_p
     meta = yaml.safe_load((out / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
     counts = {t["topic_metadata"]["name"]: t["message_count"] for t in meta["topics_with_message_count"]}
     assert counts[bf.OBS] == counts[bf.FEATURES] == counts[bf.TRANSITION] == len(data)  # only completed steps
+
+
+@pytest.mark.slow
+def test_ctrl_c_on_vkd_record_closes_the_bag_without_a_traceback(procs, teacher, tmp_path):
+    out = tmp_path / "ctrl_c"
+    rec = procs.start([VKD, "record", "--teacher", str(teacher), "--env", "cartpole", "--episodes", "200",
+                       "--out", str(out), "--seed", "1"])
+    _wait_steps(out, 200_000)
+    for _ in range(5):  # what a terminal does: every Ctrl-C goes to the whole foreground group
+        os.killpg(rec.pid, signal.SIGINT)
+        time.sleep(0.05)
+    log, _ = rec.communicate(timeout=60)
+    assert rec.returncode == 130 and "was closed with every completed step" in log, log
+    assert "Traceback" not in log, log
+    data = dataset.load(out)
+    assert len(data) > 64
 
 
 @pytest.mark.slow

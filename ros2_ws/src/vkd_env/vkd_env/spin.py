@@ -8,6 +8,8 @@ with exit code 0 and no traceback, and runs its own clean-up.
 from __future__ import annotations
 
 import os
+import signal
+import threading
 from typing import Callable
 
 import rclpy
@@ -52,6 +54,35 @@ def spin_until(node, done: Callable[[], bool] = lambda: False, period: float = 0
             raise
         return True
     return not node.context.ok()
+
+
+def init_with_stop_flag(args: list[str] | None = None) -> threading.Event:
+    """``rclpy.init`` for a node that must never be interrupted half-way (the recorder writing a bag).
+
+    rclpy's own SIGINT handling also raises ``KeyboardInterrupt`` wherever the main thread happens
+    to be, for example inside a chunk being written, and a clean-up that then writes the same block
+    again would duplicate it. Here rclpy installs no handlers; SIGINT and SIGTERM only set the
+    returned flag, and the node's spin loop stops at the next callback boundary (≤ 0.1 s). Repeated
+    signals are harmless; call ``ignore_stop_signals`` once the clean-up is done, or a signal landing
+    while Python shuts down (it restores the default handlers then) would still kill the process.
+    """
+    from rclpy.signals import SignalHandlerOptions
+
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    stop = threading.Event()
+
+    def request_stop(_signum, _frame) -> None:
+        stop.set()
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, request_stop)
+    return stop
+
+
+def ignore_stop_signals() -> None:
+    """SIGINT and SIGTERM are ignored from now on (the process is about to exit with its own code)."""
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, signal.SIG_IGN)
 
 
 def publish_status(node, publisher, name: str, level: bytes, message: str, values: dict[str, str]) -> None:

@@ -134,14 +134,25 @@ def run(args: argparse.Namespace) -> int:
     try:
         code = recorder.wait()
     except KeyboardInterrupt:
+        # More Ctrl-C's (a terminal sends each to the whole group) must not cut short the wait for
+        # the recorder closing the bag; the recorder itself treats any number of them as one.
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
         for p in (recorder, env_node):
             if p.poll() is None:
                 p.send_signal(signal.SIGINT)
         code = recorder.wait()
+        reader.join(timeout=5)
         bar.close()
-        print(f"vkd record: interrupted; {out} was closed with every completed step (`vkd bag info {out}`)",
-              file=sys.stderr)
-        env_node.wait(timeout=20)
+        if code == 0:
+            print(f"vkd record: interrupted; {out} was closed with every completed step (`vkd bag info {out}`)",
+                  file=sys.stderr)
+        else:
+            print(f"vkd record: interrupted; the recorder exited with code {code}:\n{''.join(lines[-8:])}"
+                  f"run `vkd bag repair {out}` if the bag does not read", file=sys.stderr)
+        try:
+            env_node.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            env_node.kill()
         return 130
     finally:
         reader.join(timeout=5)

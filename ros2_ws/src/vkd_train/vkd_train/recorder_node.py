@@ -10,7 +10,8 @@ logits + action, transition) under the step's stamp. Episode results are recorde
 after ``episodes`` results, or at the first episode end once ``min_steps`` steps are recorded
 (0 = until stopped).
 
-Nothing lost: on SIGINT/SIGTERM the bag is closed properly with every completed step; a write
+Nothing lost: on SIGINT/SIGTERM (any number of them) the recorder finishes the callback it is in
+and closes the bag properly with every completed step; a write
 error (disk full, permission) stops the recording with a clear message and the bag is cut back to
 its last complete block and closed in place; after SIGKILL, ``vkd bag repair PATH`` does the same.
 """
@@ -29,7 +30,7 @@ from sensor_msgs.msg import Image, JointState, Joy
 from vkd_env.env_node import (ACTION_QOS, ACTION_TOPIC, EPISODE_SUB_QOS, EPISODE_TOPIC, OBS_SUB_QOS, OBS_TOPIC,
                               TRANSITION_TOPIC, image_to_observation, stamp_to_ns)
 from vkd_env.errors import VkdError
-from vkd_env.spin import spin_until
+from vkd_env.spin import ignore_stop_signals, init_with_stop_flag, spin_until
 from vkd_train import bag_format as bf
 
 
@@ -151,7 +152,7 @@ def main(args: list[str] | None = None) -> int:
     import signal
 
     signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a file-size limit surfaces as an OSError, not a kill
-    rclpy.init(args=args)
+    stop = init_with_stop_flag(args)  # a signal never lands inside a bag write
     try:
         node = RecorderNode()
     except VkdError as error:
@@ -160,11 +161,12 @@ def main(args: list[str] | None = None) -> int:
         return 2
     code = 0
     try:
-        spin_until(node, lambda: node.finished)
+        spin_until(node, lambda: node.finished or stop.is_set())
     finally:
         code = node.close()
         node.destroy_node()
         rclpy.try_shutdown()
+        ignore_stop_signals()
     return code
 
 

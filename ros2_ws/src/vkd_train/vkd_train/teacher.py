@@ -246,9 +246,10 @@ def bootstrap(env: str, seed: int, teacher, work: Path, log: Log, rounds: int, u
             best.load_state_dict(student.state_dict())
         # the round's data first, then the checkpoint that says the round is done (a resume needs both)
         save_round_data(work, r, obs, logits)
+        tmp = work / f"dagger_round{r:02d}.pt.tmp"  # a Ctrl-C while saving leaves no half-written round
         torch.save({"round": r, "student": student.state_dict(), "best": best.state_dict(), "best_score": best_score,
-                    "opt": opt.state_dict(), "rng": json.dumps(rng.bit_generator.state)},
-                   work / f"dagger_round{r:02d}.pt")
+                    "opt": opt.state_dict(), "rng": json.dumps(rng.bit_generator.state)}, tmp)
+        tmp.replace(work / f"dagger_round{r:02d}.pt")
         log("bootstrap", round=r, frames=len(all_obs), loss=round(loss, 4), check_mean=round(check["mean"], 1),
             check_std=round(check["std"], 1), wall_s=round(time.perf_counter() - t0, 1))
         if best_score >= CHECK_TARGET[env]:

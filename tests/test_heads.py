@@ -31,9 +31,11 @@ def _grads(head, features, coeffs):
     return {n: p.grad.detach().clone() for n, p in head.named_parameters()}
 
 
+@pytest.mark.parametrize("impl", ["c", "torch"])
 @pytest.mark.parametrize("kind", ["angle", "amplitude"])
 @pytest.mark.parametrize("seed", [0, 1, 2])
-def test_fused_equals_lightning_outputs_and_gradients_float64(kind, seed):
+def test_fused_equals_lightning_outputs_and_gradients_float64(kind, seed, impl, monkeypatch):
+    monkeypatch.setenv("VKD_FUSED", impl)  # both implementations of the fused simulation
     torch.manual_seed(seed)
     fused_head = make_head(kind, 3, backend="fused").double()
     light_head = make_head(kind, 3, backend="lightning.qubit").double()
@@ -47,6 +49,38 @@ def test_fused_equals_lightning_outputs_and_gradients_float64(kind, seed):
     for name in g_f:
         assert g_f[name].abs().sum() > 0, name
         torch.testing.assert_close(g_f[name], g_l[name], atol=1e-5, rtol=0, msg=name)
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+@pytest.mark.parametrize("kind", ["angle", "amplitude"])
+def test_c_kernels_equal_the_torch_simulation_outputs_and_every_gradient(kind, dtype, monkeypatch):
+    from vkd_policy import circuit_c, fused
+
+    assert circuit_c.library() is not None, "the C kernels did not build (is a C compiler installed?)"
+    torch.manual_seed(3)
+    n, batch = (8, 37) if kind == "angle" else (9, 37)  # 37: two full tiles of 16 and a partial one
+    if kind == "angle":
+        inputs = torch.rand(batch, n, dtype=dtype) * 2 * math.pi - math.pi
+    else:
+        inputs = torch.relu(torch.randn(batch, 512, dtype=dtype))
+        inputs[5] = 1 / math.sqrt(512)  # the uniform state (the all-zero rule's embedding)
+        inputs = inputs / inputs.norm(dim=1, keepdim=True)
+    weights = torch.rand(2, n, 2, dtype=dtype) * 2 * math.pi
+    coeffs = torch.randn(batch, n, dtype=dtype)
+    results = []
+    for run in (lambda x, w: circuit_c.circuit(kind, x, w),
+                fused.angle_circuit_torch if kind == "angle" else fused.amplitude_circuit_torch):
+        x, w = inputs.clone().requires_grad_(), weights.clone().requires_grad_()
+        out = run(x, w)
+        (out * coeffs).sum().backward()
+        results.append((out.detach(), w.grad, x.grad))
+    tol = 1e-12 if dtype == torch.float64 else 2e-5
+    for got, want in zip(*results):
+        assert got.dtype == dtype
+        torch.testing.assert_close(got, want, atol=tol * max(1.0, want.abs().max().item()), rtol=0)
+    assert results[0][1][1, :, 1].abs().max() == 0  # the last RZ layer cancels in <Z>
+    monkeypatch.setenv("VKD_FUSED", "torch")
+    assert not circuit_c.usable(inputs, weights)  # the switch to the torch path works
 
 
 @pytest.mark.parametrize("kind", ["angle", "amplitude"])

@@ -1,20 +1,18 @@
 """Loads the C kernels of the fast renderer (``_raster.c``), compiling them on first use.
 
-The library is built with the system C compiler into ``$VKD_CACHE`` (default
-``~/.cache/vkd``), keyed by the source's hash, and loaded with ctypes. Where no compiler
+The library is built with the system C compiler (:mod:`vkd_env.cbuild`, cached in ``$VKD_CACHE``,
+default ``~/.cache/vkd``, keyed by the source's hash) and loaded with ctypes. Where no compiler
 is available the renderer falls back to its numpy kernels: same pixels, slower.
 """
 from __future__ import annotations
 
 import ctypes
-import hashlib
 import os
-import shutil
-import subprocess
-import tempfile
 from pathlib import Path
 
 import numpy as np
+
+from vkd_env import cbuild
 
 SOURCE = Path(__file__).with_name("_raster.c")
 # Read once, at import: a process always builds and loads the C source that matches the Python
@@ -27,40 +25,11 @@ _I = ctypes.c_int
 _D = ctypes.c_double
 
 
-def _cache_dir() -> Path:
-    return Path(os.environ.get("VKD_CACHE", Path.home() / ".cache" / "vkd"))
-
-
-def _build() -> Path | None:
-    digest = hashlib.sha256(SOURCE_BYTES).hexdigest()[:16]
-    target = _cache_dir() / f"vkd_raster_{digest}.so"
-    if target.is_file():
-        return target
-    cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
-    if cc is None:
-        return None
-    target.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(suffix=".so", dir=target.parent)
-    os.close(fd)
-    src = Path(tmp).with_suffix(".c")
-    try:
-        src.write_bytes(SOURCE_BYTES)
-        subprocess.run([cc, "-O3", "-shared", "-fPIC", "-o", tmp, str(src), "-lm"],
-                       check=True, capture_output=True, timeout=120)
-        os.replace(tmp, target)  # atomic: concurrent first uses never see a half-written file
-    except (OSError, subprocess.SubprocessError):
-        Path(tmp).unlink(missing_ok=True)
-        return None
-    finally:
-        src.unlink(missing_ok=True)
-    return target
-
-
 def load():
     """The ctypes library with typed functions, or None (then use the numpy kernels)."""
     if os.environ.get("VKD_RASTER") == "numpy":
         return None
-    path = _build()
+    path = cbuild.build(SOURCE_BYTES, "vkd_raster")
     if path is None:
         return None
     lib = ctypes.CDLL(str(path))

@@ -20,14 +20,20 @@ small factors, then applied to the whole batch; identities of this circuit make 
   joins the embedding and the first state is a real product state.
 
 So the only complex step is one elementwise phase; the rest is real batched matrix products.
-Everything is torch autograd: outputs and gradients equal PennyLane's to float precision (tests
-compare with ``lightning.qubit`` in float64 and ``default.qubit``).
+
+Two implementations of exactly this: for CPU tensors in float32/float64, C kernels with an adjoint
+backward (:mod:`vkd_policy.circuit_c`, 3-4x faster: the batch in tiles, each state in cache);
+otherwise (GPU, other dtypes, no C compiler, ``VKD_FUSED=torch``) the torch autograd code below.
+Outputs and gradients of both equal PennyLane's to float precision (tests compare them with each
+other, with ``lightning.qubit`` in float64 and with ``default.qubit``).
 """
 from __future__ import annotations
 
 from functools import lru_cache
 
 import torch
+
+from vkd_policy import circuit_c
 
 LAYERS = 2
 
@@ -155,18 +161,32 @@ def _embed_angles(angles: torch.Tensor, first_ry: torch.Tensor) -> torch.Tensor:
     return (_product(v[:, :h])[:, :, None] * _product(v[:, h:])[:, None, :]).reshape(B, -1)
 
 
-def angle_circuit(angles: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
-    """<Z_q> of the angle circuit for angles [B, n] and weights [2, n, 2] -> [B, n]."""
+def angle_circuit_torch(angles: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+    """<Z_q> of the angle circuit for angles [B, n] and weights [2, n, 2] -> [B, n] (torch ops)."""
     n = angles.shape[1]
     x = _embed_angles(angles, weights[0, :, 0])  # RY(a) RY(theta) |0> = RY(theta + a) |0>
     return _readout(_evolve(x, weights, n), n)
 
 
-def amplitude_circuit(state: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
-    """<Z_q> of the amplitude circuit for normalised real states [B, 2^n] -> [B, n]."""
+def amplitude_circuit_torch(state: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+    """<Z_q> of the amplitude circuit for normalised real states [B, 2^n] -> [B, n] (torch ops)."""
     n = state.shape[1].bit_length() - 1
     x = _apply_ry_layer(state, weights[0, :, 0], n)
     return _readout(_evolve(x, weights, n), n)
+
+
+def angle_circuit(angles: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+    """<Z_q> of the angle circuit: the C kernels (:mod:`vkd_policy.circuit_c`) for CPU float32/64, else torch."""
+    if circuit_c.usable(angles, weights):
+        return circuit_c.circuit("angle", angles, weights)
+    return angle_circuit_torch(angles, weights)
+
+
+def amplitude_circuit(state: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+    """<Z_q> of the amplitude circuit: the C kernels for CPU float32/64, else torch."""
+    if circuit_c.usable(state, weights):
+        return circuit_c.circuit("amplitude", state, weights)
+    return amplitude_circuit_torch(state, weights)
 
 
 # ----------------------------------------------------------------------------- inference

@@ -57,6 +57,7 @@ class CircuitTimer:
         self.backward = 0.0
         self._start = None
         self._end = None
+        self._handles: list = []
 
     def attach(self, z: torch.Tensor, ends: list[torch.Tensor]) -> None:
         def start(grad):
@@ -70,9 +71,13 @@ class CircuitTimer:
         z.register_hook(start)
         for t in ends:
             if t.requires_grad:
-                t.register_hook(end)
+                self._handles.append(t.register_hook(end))
 
     def settle(self) -> None:
+        # a hook on a leaf (the circuit weights) stays until removed: without this, step k ran k hooks
+        for handle in self._handles:
+            handle.remove()
+        self._handles.clear()
         if self._start is not None and self._end is not None and self._end >= self._start:
             self.backward += self._end - self._start
         self._start = self._end = None

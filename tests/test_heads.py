@@ -116,6 +116,11 @@ def test_all_zero_features_into_the_amplitude_head_give_the_uniform_state_not_na
     assert torch.isfinite(logits).all()
     (logits.sum()).backward()
     assert all(torch.isfinite(p.grad).all() for p in amp.parameters())
+    mixed = torch.rand(3, 512)
+    mixed[1] = 0  # one zero row in a batch: only that row becomes uniform
+    psi = amp.circuit_inputs(mixed)
+    torch.testing.assert_close(psi[1], torch.full((512,), 1 / math.sqrt(512)))
+    torch.testing.assert_close(psi[[0, 2]], mixed[[0, 2]] / mixed[[0, 2]].norm(dim=1, keepdim=True))
 
 
 def test_unknown_head_or_backend_is_refused():

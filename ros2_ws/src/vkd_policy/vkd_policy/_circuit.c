@@ -21,23 +21,25 @@
 #ifndef VKD_REAL
 
 #include <math.h>
+#include <pthread.h>
 #include <stdlib.h>
 #include <string.h>
 
-#define TILE 16
+#define TILE 32
 #define MAX_QUBITS 12
+#define MAX_THREADS 16
 
 typedef struct {
     int n, N;
     int perm[1 << MAX_QUBITS];       /* (ring psi)[j] = psi[perm[j]] */
-    signed char zimg[MAX_QUBITS][1 << MAX_QUBITS];  /* z_q(image[k]): read-out signs, last ring folded */
-    signed char zring[MAX_QUBITS][1 << MAX_QUBITS]; /* z_q(perm[k]): phase signs in ring order */
 } tables_t;
+
+int vkd_circuit_tile(void) { return TILE; }
 
 static int zsign(int n, int q, int k) { return 1 - 2 * ((k >> (n - 1 - q)) & 1); }
 
 static void make_tables(tables_t *tb, int n) {
-    int N = 1 << n, image[1 << MAX_QUBITS];
+    int N = 1 << n;
     tb->n = n;
     tb->N = N;
     for (int k = 0; k < N; k++) {
@@ -45,14 +47,8 @@ static void make_tables(tables_t *tb, int n) {
         for (int q = 0; q < n; q++) bits[q] = (k >> (n - 1 - q)) & 1;
         for (int q = 0; q < n; q++) bits[(q + 1) % n] ^= bits[q];
         for (int q = 0; q < n; q++) img |= bits[q] << (n - 1 - q);
-        image[k] = img;
         tb->perm[img] = k;
     }
-    for (int q = 0; q < n; q++)
-        for (int k = 0; k < N; k++) {
-            tb->zimg[q][k] = (signed char)zsign(n, q, image[k]);
-            tb->zring[q][k] = (signed char)zsign(n, q, tb->perm[k]);
-        }
 }
 
 #define VKD_REAL float
@@ -94,6 +90,100 @@ static void VKD_SUF(ry_grad)(const R *restrict l, const R *restrict p, int n, in
         }
 }
 
+/* Layers: wires two at a time (q, q+1) over quads of amplitudes, one pass over memory instead of
+ * two (the gates of a layer commute). a quad: k0 (both bits 0), k1 (+ wire q+1), k2 (+ wire q), k3. */
+#define QUADS(N, n, q, ...)                                                                \
+    do {                                                                                   \
+        int s1_ = 1 << ((n) - 1 - (q)), s2_ = s1_ >> 1;                                    \
+        for (int base_ = 0; base_ < (N); base_ += 2 * s1_)                                 \
+            for (int k_ = base_; k_ < base_ + s2_; k_++) {                                 \
+                size_t i0 = (size_t)k_ * TILE, i1 = (size_t)(k_ + s2_) * TILE;             \
+                size_t i2 = (size_t)(k_ + s1_) * TILE, i3 = (size_t)(k_ + s1_ + s2_) * TILE; \
+                __VA_ARGS__                                                                \
+            }                                                                              \
+    } while (0)
+
+/* RY(angle_q) on every wire of the real tiles a (and b, if not NULL); sign -1: the inverse layer */
+static void VKD_SUF(ry_layer)(R *restrict a, R *restrict b, int n, const R *c, const R *s, R sign) {
+    int N = 1 << n, q = 0;
+    for (; q + 1 < n; q += 2) {
+        R ca = c[q], sa = sign * s[q], cb = c[q + 1], sb = sign * s[q + 1];
+        for (int h = 0; h < (b ? 2 : 1); h++) {
+            R *restrict x = h ? b : a;
+            QUADS(N, n, q, {
+                for (int t = 0; t < TILE; t++) {
+                    R u0 = x[i0 + t], u1 = x[i1 + t], u2 = x[i2 + t], u3 = x[i3 + t];
+                    R v0 = ca * u0 - sa * u2, v2 = sa * u0 + ca * u2, v1 = ca * u1 - sa * u3, v3 = sa * u1 + ca * u3;
+                    x[i0 + t] = cb * v0 - sb * v1;
+                    x[i1 + t] = sb * v0 + cb * v1;
+                    x[i2 + t] = cb * v2 - sb * v3;
+                    x[i3 + t] = sb * v2 + cb * v3;
+                }
+            });
+        }
+    }
+    if (q < n) {
+        VKD_SUF(ry)(a, n, q, c[q], sign * s[q]);
+        if (b) VKD_SUF(ry)(b, n, q, c[q], sign * s[q]);
+    }
+}
+
+/* per wire q and sample t: sum over the wire's pairs of (l1 p0 - l0 p1), summed over the real
+ * tiles (l, p) and, if lb is not NULL, (lb, pb) too (Re and Im of complex tiles) */
+static void VKD_SUF(ry_layer_grad)(const R *restrict l, const R *restrict p, const R *restrict lb, const R *restrict pb,
+                                   int n, R out[MAX_QUBITS][TILE]) {
+    int N = 1 << n, q = 0;
+    for (int w = 0; w < n; w++)
+        for (int t = 0; t < TILE; t++) out[w][t] = 0;
+    for (; q + 1 < n; q += 2)
+        for (int h = 0; h < (lb ? 2 : 1); h++) {
+            const R *restrict L = h ? lb : l, *restrict P = h ? pb : p;
+            R *restrict ga = out[q], *restrict gb = out[q + 1];
+            QUADS(N, n, q, {
+                for (int t = 0; t < TILE; t++) {
+                    R l0 = L[i0 + t], l1 = L[i1 + t], l2 = L[i2 + t], l3 = L[i3 + t];
+                    R p0 = P[i0 + t], p1 = P[i1 + t], p2 = P[i2 + t], p3 = P[i3 + t];
+                    ga[t] += l2 * p0 - l0 * p2 + l3 * p1 - l1 * p3; /* wire q: pairs (0, 2), (1, 3) */
+                    gb[t] += l1 * p0 - l0 * p1 + l3 * p2 - l2 * p3; /* wire q+1: pairs (0, 1), (2, 3) */
+                }
+            });
+        }
+    if (q < n) {
+        VKD_SUF(ry_grad)(l, p, n, q, out[q]);
+        if (lb) VKD_SUF(ry_grad)(lb, pb, n, q, out[q]);
+    }
+}
+
+/* ev[q][t] = sum_j z_q(j) a[j][t] for every wire q, destroying a: taken wire by wire from the
+ * lowest bit as differences of pairs while the pairs' sums fold the array in half (~3 N operations
+ * per sample instead of n N). */
+static void VKD_SUF(signed_sums)(R *restrict a, int n, R ev[MAX_QUBITS][TILE]) {
+    for (int q = n - 1, size = 1 << n; q >= 0; q--, size /= 2) {
+        R acc[TILE] = {0};
+        for (int m = 0; m < size / 2; m++) {
+            const R *a0 = a + (size_t)2 * m * TILE, *a1 = a0 + TILE;
+            R *dst = a + (size_t)m * TILE; /* m < 2m: written after its pair is read */
+            for (int t = 0; t < TILE; t++) {
+                R u = a0[t], v = a1[t];
+                acc[t] += u - v;
+                dst[t] = u + v;
+            }
+        }
+        for (int t = 0; t < TILE; t++) ev[q][t] = acc[t];
+    }
+}
+
+/* <Z_q> of a tile, all wires: sum_j z_q(j) |psi[perm[j]]|^2 (the last ring folded in). tmp: N * TILE. */
+static void VKD_SUF(readout)(const tables_t *tb, const R *restrict pr, const R *restrict pi, R *restrict tmp,
+                             R ev[MAX_QUBITS][TILE]) {
+    for (int j = 0; j < tb->N; j++) {
+        const R *ar = pr + (size_t)tb->perm[j] * TILE, *ai = pi + (size_t)tb->perm[j] * TILE;
+        R *dst = tmp + (size_t)j * TILE;
+        for (int t = 0; t < TILE; t++) dst[t] = ar[t] * ar[t] + ai[t] * ai[t];
+    }
+    VKD_SUF(signed_sums)(tmp, tb->n, ev);
+}
+
 typedef struct {
     R c1[MAX_QUBITS], s1[MAX_QUBITS];  /* first RY layer (amplitude; the angle head's joins its embedding) */
     R c2[MAX_QUBITS], s2[MAX_QUBITS];  /* second RY layer */
@@ -103,7 +193,7 @@ typedef struct {
 static int VKD_SUF(prepare)(VKD_SUF(weights_t) *wt, const tables_t *tb, const R *w) {
     int n = tb->n, N = tb->N;
     wt->cph = malloc(sizeof(R) * N);
-    wt->sph = malloc(sizeof(R) * N);
+    wt->sph = malloc(sizeof(R) * N);  /* release() frees both, also after a failure here */
     if (!wt->cph || !wt->sph) return -1;
     for (int q = 0; q < n; q++) {
         wt->c1[q] = (R)cos(0.5 * w[(0 * n + q) * 2 + 0]);
@@ -113,7 +203,7 @@ static int VKD_SUF(prepare)(VKD_SUF(weights_t) *wt, const tables_t *tb, const R 
     }
     for (int k = 0; k < N; k++) {
         double phi = 0.0;
-        for (int q = 0; q < n; q++) phi += -0.5 * tb->zring[q][k] * (double)w[(0 * n + q) * 2 + 1];
+        for (int q = 0; q < n; q++) phi += -0.5 * zsign(n, q, tb->perm[k]) * (double)w[(0 * n + q) * 2 + 1];
         wt->cph[k] = (R)cos(phi);
         wt->sph[k] = (R)sin(phi);
     }
@@ -151,7 +241,7 @@ static void VKD_SUF(tile_forward)(int kind, const tables_t *tb, const VKD_SUF(we
     } else { /* amplitude: the state, then RY(w[0,q,0]) on every wire */
         for (int k = 0; k < N; k++)
             for (int t = 0; t < TILE; t++) x[(size_t)k * TILE + t] = t < nb ? in[(size_t)(b0 + t) * N + k] : 0;
-        for (int q = 0; q < n; q++) VKD_SUF(ry)(x, n, q, wt->c1[q], wt->s1[q]);
+        VKD_SUF(ry_layer)(x, NULL, n, wt->c1, wt->s1, 1);
     }
     for (int k = 0; k < N; k++) {
         const R *src = x + (size_t)tb->perm[k] * TILE;
@@ -163,122 +253,188 @@ static void VKD_SUF(tile_forward)(int kind, const tables_t *tb, const VKD_SUF(we
     }
     memcpy(pr, yr, sizeof(R) * N * TILE);
     memcpy(pi, yi, sizeof(R) * N * TILE);
-    for (int q = 0; q < n; q++) {
-        VKD_SUF(ry)(pr, n, q, wt->c2[q], wt->s2[q]);
-        VKD_SUF(ry)(pi, n, q, wt->c2[q], wt->s2[q]);
-    }
+    VKD_SUF(ry_layer)(pr, pi, n, wt->c2, wt->s2, 1);
 }
 
-/* Buffers of one tile: x, y (Re, Im), p (Re, Im), lambda (Re, Im) */
-static R *VKD_SUF(tile_buffers)(int N) { return malloc(sizeof(R) * (size_t)N * TILE * 7); }
+/* One call's work, split over threads by tiles. save: NULL, or [tiles][5][N][TILE] states
+ * (x, y Re, y Im, psi Re, psi Im) written by the forward pass and read by the backward pass. */
+typedef struct {
+    int kind, B;
+    const tables_t *tb;
+    const VKD_SUF(weights_t) *wt;
+    const R *in, *w, *g;
+    R *out, *grad_in, *save;
+    const R *saved;
+    int tile_begin, tile_end, failed;
+    double g1[MAX_QUBITS], gz[MAX_QUBITS], g2[MAX_QUBITS];
+} VKD_SUF(job_t);
 
-int VKD_SUF(vkd_circuit_forward)(int kind, int n, int B, const R *in, const R *w, R *out) {
-    static tables_t tb;
-    if (n < 1 || n > MAX_QUBITS) return -2;
-    if (tb.n != n) make_tables(&tb, n);
-    int N = tb.N;
-    VKD_SUF(weights_t) wt;
-    R *buf = VKD_SUF(tile_buffers)(N);
-    if (!buf || VKD_SUF(prepare)(&wt, &tb, w)) { free(buf); return -1; }
-    R *x = buf, *yr = x + N * TILE, *yi = yr + N * TILE, *pr = yi + N * TILE, *pi = pr + N * TILE;
-    for (int b0 = 0; b0 < B; b0 += TILE) {
-        int nb = B - b0 < TILE ? B - b0 : TILE;
-        VKD_SUF(tile_forward)(kind, &tb, &wt, w, in, b0, nb, x, yr, yi, pr, pi);
-        R *prob = yr; /* y is not needed any more: reuse it for |psi|^2 */
-        for (size_t i = 0; i < (size_t)N * TILE; i++) prob[i] = pr[i] * pr[i] + pi[i] * pi[i];
-        for (int q = 0; q < n; q++) {
-            R acc[TILE] = {0};
-            const signed char *sg = tb.zimg[q];
-            for (int k = 0; k < N; k++) {
-                const R *pk = prob + (size_t)k * TILE;
-                R sgn = (R)sg[k];
-                for (int t = 0; t < TILE; t++) acc[t] += sgn * pk[t];
-            }
-            for (int t = 0; t < nb; t++) out[(size_t)(b0 + t) * n + q] = acc[t];
-        }
+static void VKD_SUF(forward_tiles)(VKD_SUF(job_t) *job) {
+    const tables_t *tb = job->tb;
+    int n = tb->n, N = tb->N;
+    R *buf = malloc(sizeof(R) * (size_t)N * TILE * (job->save ? 1 : 6)), *tmp = buf;
+    if (!buf) { job->failed = 1; return; }
+    for (int tile = job->tile_begin; tile < job->tile_end; tile++) {
+        int b0 = tile * TILE, nb = job->B - b0 < TILE ? job->B - b0 : TILE;
+        R *x = job->save ? job->save + (size_t)tile * 5 * N * TILE : buf + (size_t)N * TILE;
+        R *yr = x + N * TILE, *yi = yr + N * TILE, *pr = yi + N * TILE, *pi = pr + N * TILE;
+        VKD_SUF(tile_forward)(job->kind, tb, job->wt, job->w, job->in, b0, nb, x, yr, yi, pr, pi);
+        R ev[MAX_QUBITS][TILE];
+        VKD_SUF(readout)(tb, pr, pi, tmp, ev);
+        for (int q = 0; q < n; q++)
+            for (int t = 0; t < nb; t++) job->out[(size_t)(b0 + t) * n + q] = ev[q][t];
     }
-    VKD_SUF(release)(&wt);
     free(buf);
-    return 0;
 }
 
-/* g: dL/d<Z> [B, n]. grad_w: [2, n, 2] (double, overwritten). grad_in: dL/d(inputs), [B, n] or [B, N], or NULL. */
-int VKD_SUF(vkd_circuit_backward)(int kind, int n, int B, const R *in, const R *w, const R *g, double *grad_w, R *grad_in) {
-    static tables_t tb;
-    if (n < 1 || n > MAX_QUBITS) return -2;
-    if (tb.n != n) make_tables(&tb, n);
-    int N = tb.N;
-    VKD_SUF(weights_t) wt;
-    R *buf = VKD_SUF(tile_buffers)(N);
-    if (!buf || VKD_SUF(prepare)(&wt, &tb, w)) { free(buf); return -1; }
-    R *x = buf, *yr = x + N * TILE, *yi = yr + N * TILE, *pr = yi + N * TILE, *pi = pr + N * TILE;
-    R *lr = pi + N * TILE, *li = lr + N * TILE;
-    double g1[MAX_QUBITS] = {0}, gz[MAX_QUBITS] = {0}, g2[MAX_QUBITS] = {0};
-    for (int b0 = 0; b0 < B; b0 += TILE) {
-        int nb = B - b0 < TILE ? B - b0 : TILE;
-        VKD_SUF(tile_forward)(kind, &tb, &wt, w, in, b0, nb, x, yr, yi, pr, pi);
+static void VKD_SUF(backward_tiles)(VKD_SUF(job_t) *job) {
+    const tables_t *tb = job->tb;
+    const VKD_SUF(weights_t) *wt = job->wt;
+    int n = tb->n, N = tb->N, kind = job->kind;
+    R *buf = malloc(sizeof(R) * (size_t)N * TILE * (job->saved ? 4 : 9));
+    if (!buf) { job->failed = 1; return; }
+    for (int tile = job->tile_begin; tile < job->tile_end; tile++) {
+        int b0 = tile * TILE, nb = job->B - b0 < TILE ? job->B - b0 : TILE;
+        const R *x, *yr, *yi, *pr, *pi;
+        R *lr = buf, *li = lr + N * TILE, *mu = li + N * TILE, *cz = mu + N * TILE;
+        if (job->saved) {
+            x = job->saved + (size_t)tile * 5 * N * TILE;
+        } else { /* recompute the forward states */
+            R *xs = cz + N * TILE;
+            VKD_SUF(tile_forward)(kind, tb, wt, job->w, job->in, b0, nb, xs, xs + N * TILE, xs + 2 * N * TILE,
+                                  xs + 3 * N * TILE, xs + 4 * N * TILE);
+            x = xs;
+        }
+        yr = x + N * TILE;
+        yi = yr + N * TILE;
+        pr = yi + N * TILE;
+        pi = pr + N * TILE;
         /* lambda = sum_q g_q O_q psi */
         R gt[MAX_QUBITS][TILE];
         for (int q = 0; q < n; q++)
-            for (int t = 0; t < TILE; t++) gt[q][t] = t < nb ? g[(size_t)(b0 + t) * n + q] : 0;
-        for (int k = 0; k < N; k++) {
-            R s[TILE] = {0};
-            for (int q = 0; q < n; q++) {
-                R sgn = (R)tb.zimg[q][k];
-                for (int t = 0; t < TILE; t++) s[t] += sgn * gt[q][t];
+            for (int t = 0; t < TILE; t++) gt[q][t] = t < nb ? job->g[(size_t)(b0 + t) * n + q] : 0;
+        /* S[j] = sum_q g_q z_q(j), built wire by wire (each new wire the lowest bit so far); then
+         * lambda[perm[j]] = S[j] psi[perm[j]] (the read-out signs are z_q(image[k])) */
+        R *S = mu;
+        for (int t = 0; t < TILE; t++) S[t] = 0;
+        for (int q = 0, size = 1; q < n; q++, size *= 2)
+            for (int m = size - 1; m >= 0; m--) {
+                R *src = S + (size_t)m * TILE, *d0 = S + (size_t)2 * m * TILE, *d1 = d0 + TILE;
+                for (int t = 0; t < TILE; t++) {
+                    R v = src[t];
+                    d1[t] = v - gt[q][t];
+                    d0[t] = v + gt[q][t];
+                }
             }
+        for (int j = 0; j < N; j++) {
+            size_t k = (size_t)tb->perm[j] * TILE;
+            const R *sj = S + (size_t)j * TILE;
             for (int t = 0; t < TILE; t++) {
-                lr[(size_t)k * TILE + t] = s[t] * pr[(size_t)k * TILE + t];
-                li[(size_t)k * TILE + t] = s[t] * pi[(size_t)k * TILE + t];
+                lr[k + t] = sj[t] * pr[k + t];
+                li[k + t] = sj[t] * pi[k + t];
             }
         }
         /* second RY layer: gradients, then lambda back through it */
-        for (int q = 0; q < n; q++) {
-            R acc[TILE] = {0};
-            VKD_SUF(ry_grad)(lr, pr, n, q, acc);
-            VKD_SUF(ry_grad)(li, pi, n, q, acc);
-            for (int t = 0; t < TILE; t++) g2[q] += acc[t];
-        }
-        for (int q = 0; q < n; q++) {
-            VKD_SUF(ry)(lr, n, q, wt.c2[q], -wt.s2[q]);
-            VKD_SUF(ry)(li, n, q, wt.c2[q], -wt.s2[q]);
-        }
-        /* the phase: dL/dw[0,q,1] = sum_k zring_q(k) (lr yi - li yr); then lambda back to x's basis (real part) */
-        R *mu = pr; /* psi is not needed any more */
+        R acc[MAX_QUBITS][TILE];
+        VKD_SUF(ry_layer_grad)(lr, pr, li, pi, n, acc);
+        for (int q = 0; q < n; q++)
+            for (int t = 0; t < TILE; t++) job->g2[q] += acc[q][t];
+        VKD_SUF(ry_layer)(lr, li, n, wt->c2, wt->s2, -1);
+        /* the phase: dL/dw[0,q,1] = sum_k z_q(perm[k]) (lr yi - li yr); then lambda back to x's basis (real part) */
         for (int k = 0; k < N; k++) {
-            double ck = 0.0;
-            R cp = wt.cph[k], sp = wt.sph[k];
-            R *dst = mu + (size_t)tb.perm[k] * TILE;
+            R cp = wt->cph[k], sp = wt->sph[k];
+            size_t i = (size_t)k * TILE, j = (size_t)tb->perm[k] * TILE;
             for (int t = 0; t < TILE; t++) {
-                size_t i = (size_t)k * TILE + t;
-                ck += (double)(lr[i] * yi[i] - li[i] * yr[i]);
-                dst[t] = cp * lr[i] + sp * li[i];
+                cz[j + t] = lr[i + t] * yi[i + t] - li[i + t] * yr[i + t];
+                mu[j + t] = cp * lr[i + t] + sp * li[i + t];
             }
-            for (int q = 0; q < n; q++) gz[q] += tb.zring[q][k] * ck;
         }
+        R ez[MAX_QUBITS][TILE];
+        VKD_SUF(signed_sums)(cz, n, ez);
+        for (int q = 0; q < n; q++)
+            for (int t = 0; t < TILE; t++) job->gz[q] += ez[q][t];
         /* first RY layer (amplitude) or the embedding's RY (angle): same gradient form on real states */
+        VKD_SUF(ry_layer_grad)(mu, x, NULL, NULL, n, acc);
         for (int q = 0; q < n; q++) {
-            R acc[TILE] = {0};
-            VKD_SUF(ry_grad)(mu, x, n, q, acc);
-            for (int t = 0; t < TILE; t++) g1[q] += acc[t];
-            if (kind == 0 && grad_in)
-                for (int t = 0; t < nb; t++) grad_in[(size_t)(b0 + t) * n + q] = acc[t];
+            for (int t = 0; t < TILE; t++) job->g1[q] += acc[q][t];
+            if (kind == 0 && job->grad_in)
+                for (int t = 0; t < nb; t++) job->grad_in[(size_t)(b0 + t) * n + q] = acc[q][t];
         }
-        if (kind == 1 && grad_in) { /* dL/dstate = 2 RY1^T mu */
-            for (int q = 0; q < n; q++) VKD_SUF(ry)(mu, n, q, wt.c1[q], -wt.s1[q]);
+        if (kind == 1 && job->grad_in) { /* dL/dstate = 2 RY1^T mu */
+            VKD_SUF(ry_layer)(mu, NULL, n, wt->c1, wt->s1, -1);
             for (int t = 0; t < nb; t++)
-                for (int k = 0; k < N; k++) grad_in[(size_t)(b0 + t) * N + k] = 2 * mu[(size_t)k * TILE + t];
+                for (int k = 0; k < N; k++) job->grad_in[(size_t)(b0 + t) * N + k] = 2 * mu[(size_t)k * TILE + t];
         }
     }
+    free(buf);
+}
+
+static void *VKD_SUF(forward_thread)(void *job) { VKD_SUF(forward_tiles)(job); return NULL; }
+static void *VKD_SUF(backward_thread)(void *job) { VKD_SUF(backward_tiles)(job); return NULL; }
+
+/* Runs the tiles of ``base`` on up to ``threads`` threads (the caller's thread included); returns
+ * the number of jobs (their accumulators to be summed by the caller). */
+static int VKD_SUF(run)(VKD_SUF(job_t) *jobs, const VKD_SUF(job_t) *base, int threads, void *(*body)(void *)) {
+    int tiles = (base->B + TILE - 1) / TILE;
+    if (threads > tiles) threads = tiles;
+    if (threads < 1) threads = 1;
+    if (threads > MAX_THREADS) threads = MAX_THREADS;
+    pthread_t ids[MAX_THREADS];
+    int started[MAX_THREADS] = {0};
+    for (int j = 0; j < threads; j++) {
+        jobs[j] = *base;
+        jobs[j].tile_begin = tiles * j / threads;
+        jobs[j].tile_end = tiles * (j + 1) / threads;
+    }
+    for (int j = 1; j < threads; j++) started[j] = pthread_create(&ids[j], NULL, body, &jobs[j]) == 0;
+    body(&jobs[0]);
+    for (int j = 1; j < threads; j++) {
+        if (started[j]) pthread_join(ids[j], NULL);
+        else body(&jobs[j]); /* no thread: do its share here */
+    }
+    return threads;
+}
+
+/* out: <Z> [B, n]. save: NULL, or room for the states the backward pass reuses (see job_t). */
+int VKD_SUF(vkd_circuit_forward)(int kind, int n, int B, const R *in, const R *w, R *out, R *save, int threads) {
+    static tables_t tb;
+    if (n < 1 || n > MAX_QUBITS) return -2;
+    if (tb.n != n) make_tables(&tb, n);
+    VKD_SUF(weights_t) wt;
+    if (VKD_SUF(prepare)(&wt, &tb, w)) { VKD_SUF(release)(&wt); return -1; }
+    VKD_SUF(job_t) base = {0}, jobs[MAX_THREADS];
+    base.kind = kind; base.B = B; base.tb = &tb; base.wt = &wt; base.in = in; base.w = w;
+    base.out = out; base.save = save;
+    int used = VKD_SUF(run)(jobs, &base, threads, VKD_SUF(forward_thread)), failed = 0;
+    for (int j = 0; j < used; j++) failed |= jobs[j].failed;
+    VKD_SUF(release)(&wt);
+    return failed ? -1 : 0;
+}
+
+/* g: dL/d<Z> [B, n]. grad_w: [2, n, 2] (double, overwritten). grad_in: dL/d(inputs), [B, n] or
+ * [B, N], or NULL. saved: the forward pass's states, or NULL (then recomputed). */
+int VKD_SUF(vkd_circuit_backward)(int kind, int n, int B, const R *in, const R *w, const R *g, double *grad_w,
+                                  R *grad_in, const R *saved, int threads) {
+    static tables_t tb;
+    if (n < 1 || n > MAX_QUBITS) return -2;
+    if (tb.n != n) make_tables(&tb, n);
+    VKD_SUF(weights_t) wt;
+    if (VKD_SUF(prepare)(&wt, &tb, w)) { VKD_SUF(release)(&wt); return -1; }
+    VKD_SUF(job_t) base = {0}, jobs[MAX_THREADS];
+    base.kind = kind; base.B = B; base.tb = &tb; base.wt = &wt; base.in = in; base.w = w; base.g = g;
+    base.grad_in = grad_in; base.saved = saved;
+    int used = VKD_SUF(run)(jobs, &base, threads, VKD_SUF(backward_thread)), failed = 0;
     for (int q = 0; q < n; q++) {
-        grad_w[(0 * n + q) * 2 + 0] = g1[q];
-        grad_w[(0 * n + q) * 2 + 1] = gz[q];
-        grad_w[(1 * n + q) * 2 + 0] = g2[q];
+        double g1 = 0, gz = 0, g2 = 0; /* summed in job order: the same result for any timing */
+        for (int j = 0; j < used; j++) { g1 += jobs[j].g1[q]; gz += jobs[j].gz[q]; g2 += jobs[j].g2[q]; }
+        grad_w[(0 * n + q) * 2 + 0] = g1;
+        grad_w[(0 * n + q) * 2 + 1] = gz;
+        grad_w[(1 * n + q) * 2 + 0] = g2;
         grad_w[(1 * n + q) * 2 + 1] = 0.0; /* the second RZ layer cancels in <Z> */
     }
+    for (int j = 0; j < used; j++) failed |= jobs[j].failed;
     VKD_SUF(release)(&wt);
-    free(buf);
-    return 0;
+    return failed ? -1 : 0;
 }
 
 #undef R

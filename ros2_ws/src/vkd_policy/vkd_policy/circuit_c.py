@@ -2,7 +2,10 @@
 
 For CPU tensors in float32 or float64, ``fused.angle_circuit`` and ``fused.amplitude_circuit`` run
 here: one C call for the forward pass and one for the adjoint backward pass, samples in tiles of
-16 so that each gate is a vector loop and a tile's states stay in cache. Same circuit, same
+32 (amplitude-major) so that each gate is a vector loop over samples and a tile's states stay in
+cache. The forward pass keeps the states the backward pass needs (5 x 2^n values per sample) when
+a gradient is wanted. The kernels can share the tiles out over threads (``THREADS``; the weight
+gradients are then summed in a fixed order: same threads, same numbers); one is the default. Same circuit, same
 identities and the same results as the torch path in :mod:`vkd_policy.fused` (tests compare both
 with each other and with PennyLane's ``lightning.qubit``); the torch path remains for other
 devices and dtypes, where no C compiler is found, and with ``VKD_FUSED=torch``.
@@ -24,6 +27,11 @@ SOURCE_BYTES = Path(__file__).with_name("_circuit.c").read_bytes()  # read at im
 KINDS = {"angle": 0, "amplitude": 1}
 SUFFIX = {torch.float32: "_f", torch.float64: "_d"}
 _LIB: list = []  # [library or None], once per process
+# Threads per call. 1: torch's OpenMP workers keep spinning on the other core for a while after
+# each of its parallel ops, and a second kernel thread competing with them made a training step
+# slower, not faster (measured, angle / amplitude head at 2 torch threads: 2.3 / 3.4 ms with one
+# kernel thread, 2.7-6.3 / 4.6-6.3 ms with two). 0: torch.get_num_threads().
+THREADS = 1
 
 
 def library():
@@ -37,9 +45,10 @@ def library():
             P, I = ctypes.c_void_p, ctypes.c_int
             for suffix in SUFFIX.values():
                 fwd = getattr(lib, f"vkd_circuit_forward{suffix}")
-                fwd.argtypes, fwd.restype = [I, I, I, P, P, P], I
+                fwd.argtypes, fwd.restype = [I, I, I, P, P, P, P, I], I
                 bwd = getattr(lib, f"vkd_circuit_backward{suffix}")
-                bwd.argtypes, bwd.restype = [I, I, I, P, P, P, P, P], I
+                bwd.argtypes, bwd.restype = [I, I, I, P, P, P, P, P, P, I], I
+            lib.vkd_circuit_tile.argtypes, lib.vkd_circuit_tile.restype = [], I
         _LIB.append(lib)
     return _LIB[0]
 
@@ -47,6 +56,20 @@ def library():
 def usable(inputs: torch.Tensor, weights: torch.Tensor) -> bool:
     return (inputs.device.type == "cpu" and weights.device.type == "cpu" and inputs.dtype in SUFFIX
             and weights.dtype == inputs.dtype and inputs.dim() == 2 and library() is not None)
+
+
+# Buffers for the saved states, reused: a fresh 2-3 MB tensor per step cost page faults (the
+# allocator hands big blocks back to the OS). A buffer returns here after its backward pass.
+_FREE: list[torch.Tensor] = []
+
+
+def _take_buffer(numel: int, dtype: torch.dtype) -> torch.Tensor:
+    for i, buf in enumerate(_FREE):
+        if buf.dtype == dtype and buf.numel() >= numel:
+            return _FREE.pop(i)[:numel]
+    if len(_FREE) > 4:
+        _FREE.clear()
+    return torch.empty(numel, dtype=dtype)
 
 
 def _check(code: int, what: str) -> None:
@@ -60,28 +83,38 @@ class CircuitFunction(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, kind: str, inputs: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+        lib = library()
         inputs, weights = inputs.detach().contiguous(), weights.detach().contiguous()
-        n = weights.shape[1]
-        out = torch.empty(inputs.shape[0], n, dtype=inputs.dtype)
-        suffix = SUFFIX[inputs.dtype]
-        _check(getattr(library(), f"vkd_circuit_forward{suffix}")(
-            KINDS[kind], n, inputs.shape[0], inputs.data_ptr(), weights.data_ptr(), out.data_ptr()), "forward")
-        ctx.kind = kind
-        ctx.save_for_backward(inputs, weights)
+        batch, n = inputs.shape[0], weights.shape[1]
+        out = torch.empty(batch, n, dtype=inputs.dtype)
+        # the states the backward pass needs, kept instead of recomputed (5 x 2^n values per sample)
+        save = None
+        if ctx.needs_input_grad[1] or ctx.needs_input_grad[2]:
+            tile = lib.vkd_circuit_tile()
+            save = _take_buffer(-(-batch // tile) * 5 * 2 ** n * tile, inputs.dtype)
+        threads = THREADS or torch.get_num_threads()
+        _check(getattr(lib, f"vkd_circuit_forward{SUFFIX[inputs.dtype]}")(
+            KINDS[kind], n, batch, inputs.data_ptr(), weights.data_ptr(), out.data_ptr(),
+            save.data_ptr() if save is not None else None, threads), "forward")
+        ctx.kind, ctx.threads, ctx.released = kind, threads, False
+        ctx.save_for_backward(inputs, weights, save if save is not None else torch.empty(0))
         return out
 
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, grad_out: torch.Tensor):
-        inputs, weights = ctx.saved_tensors
+        inputs, weights, save = ctx.saved_tensors
         n = weights.shape[1]
         grad_out = grad_out.to(inputs.dtype).contiguous()
         grad_w = torch.empty(weights.shape, dtype=torch.float64)
         grad_in = torch.empty_like(inputs) if ctx.needs_input_grad[1] else None
-        suffix = SUFFIX[inputs.dtype]
-        _check(getattr(library(), f"vkd_circuit_backward{suffix}")(
+        _check(getattr(library(), f"vkd_circuit_backward{SUFFIX[inputs.dtype]}")(
             KINDS[ctx.kind], n, inputs.shape[0], inputs.data_ptr(), weights.data_ptr(), grad_out.data_ptr(),
-            grad_w.data_ptr(), grad_in.data_ptr() if grad_in is not None else None), "backward")
+            grad_w.data_ptr(), grad_in.data_ptr() if grad_in is not None else None,
+            save.data_ptr() if save.numel() and not ctx.released else None, ctx.threads), "backward")
+        if save.numel() and not ctx.released:
+            ctx.released = True  # a second backward (retain_graph) recomputes the states instead
+            _FREE.append(save)
         return None, grad_in, grad_w.to(weights.dtype) if ctx.needs_input_grad[2] else None
 
 

@@ -130,8 +130,11 @@ class VQCHead(nn.Module):
         if self.kind == "angle":
             return math.pi * torch.tanh(self.pre(features))
         norm = features.norm(dim=-1, keepdim=True)
-        uniform = torch.full_like(features, 1.0 / math.sqrt(features.shape[-1]))
-        return torch.where(norm < ZERO_NORM, uniform, features / norm.clamp_min(ZERO_NORM))
+        state = features / norm.clamp_min(ZERO_NORM)
+        zero = norm < ZERO_NORM
+        if bool(zero.any()):  # rare: only then the (slower) select
+            state = torch.where(zero, torch.full_like(features, 1.0 / math.sqrt(features.shape[-1])), state)
+        return state
 
     def expectations(self, inputs: torch.Tensor) -> torch.Tensor:
         """<Z_q> for circuit inputs [B, .] -> [B, n_qubits], on this head's backend."""

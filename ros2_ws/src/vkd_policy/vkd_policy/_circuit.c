@@ -239,8 +239,17 @@ static void VKD_SUF(tile_forward)(int kind, const tables_t *tb, const VKD_SUF(we
                 }
             }
     } else { /* amplitude: the state, then RY(w[0,q,0]) on every wire */
-        for (int k = 0; k < N; k++)
-            for (int t = 0; t < TILE; t++) x[(size_t)k * TILE + t] = t < nb ? in[(size_t)(b0 + t) * N + k] : 0;
+        /* transpose [nb, N] -> [N, TILE] in blocks of 16 amplitudes: the 16 lines written stay in cache */
+        for (int k0 = 0; k0 < N; k0 += 16) {
+            int k1 = k0 + 16 < N ? k0 + 16 : N;
+            for (int t = 0; t < TILE; t++) {
+                const R *row = in + (size_t)(b0 + t) * N;
+                if (t < nb)
+                    for (int k = k0; k < k1; k++) x[(size_t)k * TILE + t] = row[k];
+                else
+                    for (int k = k0; k < k1; k++) x[(size_t)k * TILE + t] = 0;
+            }
+        }
         VKD_SUF(ry_layer)(x, NULL, n, wt->c1, wt->s1, 1);
     }
     for (int k = 0; k < N; k++) {

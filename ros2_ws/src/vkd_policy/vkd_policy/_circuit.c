@@ -51,6 +51,16 @@ static void make_tables(tables_t *tb, int n) {
     }
 }
 
+/* the tables for n qubits, made once (calls may come from several threads: ctypes drops the GIL) */
+static const tables_t *get_tables(int n) {
+    static tables_t tables[MAX_QUBITS + 1];
+    static pthread_mutex_t lock = PTHREAD_MUTEX_INITIALIZER;
+    pthread_mutex_lock(&lock);
+    if (tables[n].n != n) make_tables(&tables[n], n);
+    pthread_mutex_unlock(&lock);
+    return &tables[n];
+}
+
 #define VKD_REAL float
 #define VKD_SUF(name) name##_f
 #include __FILE__
@@ -406,13 +416,12 @@ static int VKD_SUF(run)(VKD_SUF(job_t) *jobs, const VKD_SUF(job_t) *base, int th
 
 /* out: <Z> [B, n]. save: NULL, or room for the states the backward pass reuses (see job_t). */
 int VKD_SUF(vkd_circuit_forward)(int kind, int n, int B, const R *in, const R *w, R *out, R *save, int threads) {
-    static tables_t tb;
     if (n < 1 || n > MAX_QUBITS) return -2;
-    if (tb.n != n) make_tables(&tb, n);
+    const tables_t *tb = get_tables(n);
     VKD_SUF(weights_t) wt;
-    if (VKD_SUF(prepare)(&wt, &tb, w)) { VKD_SUF(release)(&wt); return -1; }
+    if (VKD_SUF(prepare)(&wt, tb, w)) { VKD_SUF(release)(&wt); return -1; }
     VKD_SUF(job_t) base = {0}, jobs[MAX_THREADS];
-    base.kind = kind; base.B = B; base.tb = &tb; base.wt = &wt; base.in = in; base.w = w;
+    base.kind = kind; base.B = B; base.tb = tb; base.wt = &wt; base.in = in; base.w = w;
     base.out = out; base.save = save;
     int used = VKD_SUF(run)(jobs, &base, threads, VKD_SUF(forward_thread)), failed = 0;
     for (int j = 0; j < used; j++) failed |= jobs[j].failed;
@@ -424,13 +433,12 @@ int VKD_SUF(vkd_circuit_forward)(int kind, int n, int B, const R *in, const R *w
  * [B, N], or NULL. saved: the forward pass's states, or NULL (then recomputed). */
 int VKD_SUF(vkd_circuit_backward)(int kind, int n, int B, const R *in, const R *w, const R *g, double *grad_w,
                                   R *grad_in, const R *saved, int threads) {
-    static tables_t tb;
     if (n < 1 || n > MAX_QUBITS) return -2;
-    if (tb.n != n) make_tables(&tb, n);
+    const tables_t *tb = get_tables(n);
     VKD_SUF(weights_t) wt;
-    if (VKD_SUF(prepare)(&wt, &tb, w)) { VKD_SUF(release)(&wt); return -1; }
+    if (VKD_SUF(prepare)(&wt, tb, w)) { VKD_SUF(release)(&wt); return -1; }
     VKD_SUF(job_t) base = {0}, jobs[MAX_THREADS];
-    base.kind = kind; base.B = B; base.tb = &tb; base.wt = &wt; base.in = in; base.w = w; base.g = g;
+    base.kind = kind; base.B = B; base.tb = tb; base.wt = &wt; base.in = in; base.w = w; base.g = g;
     base.grad_in = grad_in; base.saved = saved;
     int used = VKD_SUF(run)(jobs, &base, threads, VKD_SUF(backward_thread)), failed = 0;
     for (int q = 0; q < n; q++) {

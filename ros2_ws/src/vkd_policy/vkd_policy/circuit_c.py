@@ -5,10 +5,11 @@ here: one C call for the forward pass and one for the adjoint backward pass, sam
 32 (amplitude-major) so that each gate is a vector loop over samples and a tile's states stay in
 cache. The forward pass keeps the states the backward pass needs (5 x 2^n values per sample) when
 a gradient is wanted. The kernels can share the tiles out over threads (``THREADS``; the weight
-gradients are then summed in a fixed order: same threads, same numbers); one is the default. Same circuit, same
-identities and the same results as the torch path in :mod:`vkd_policy.fused` (tests compare both
-with each other and with PennyLane's ``lightning.qubit``); the torch path remains for other
-devices and dtypes, where no C compiler is found, and with ``VKD_FUSED=torch``.
+gradients are then summed in a fixed order: same threads, same numbers); one is the default.
+
+Same circuit, same identities and the same results as the torch path in :mod:`vkd_policy.fused`
+(tests compare both with each other and with PennyLane's ``lightning.qubit``); the torch path
+remains for other devices and dtypes, where no C compiler is found, and with ``VKD_FUSED=torch``.
 
 Built on first use with ``-O3 -march=native`` (:mod:`vkd_env.cbuild`; the cache key includes the
 CPU's feature flags).
@@ -96,7 +97,7 @@ class CircuitFunction(torch.autograd.Function):
         _check(getattr(lib, f"vkd_circuit_forward{SUFFIX[inputs.dtype]}")(
             KINDS[kind], n, batch, inputs.data_ptr(), weights.data_ptr(), out.data_ptr(),
             save.data_ptr() if save is not None else None, threads), "forward")
-        ctx.kind, ctx.threads, ctx.released = kind, threads, False
+        ctx.kind, ctx.threads, ctx.released, ctx.lib = kind, threads, False, lib
         ctx.save_for_backward(inputs, weights, save if save is not None else torch.empty(0))
         return out
 
@@ -108,7 +109,7 @@ class CircuitFunction(torch.autograd.Function):
         grad_out = grad_out.to(inputs.dtype).contiguous()
         grad_w = torch.empty(weights.shape, dtype=torch.float64)
         grad_in = torch.empty_like(inputs) if ctx.needs_input_grad[1] else None
-        _check(getattr(library(), f"vkd_circuit_backward{SUFFIX[inputs.dtype]}")(
+        _check(getattr(ctx.lib, f"vkd_circuit_backward{SUFFIX[inputs.dtype]}")(
             KINDS[ctx.kind], n, inputs.shape[0], inputs.data_ptr(), weights.data_ptr(), grad_out.data_ptr(),
             grad_w.data_ptr(), grad_in.data_ptr() if grad_in is not None else None,
             save.data_ptr() if save.numel() and not ctx.released else None, ctx.threads), "backward")

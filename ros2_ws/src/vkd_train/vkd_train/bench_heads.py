@@ -5,7 +5,8 @@ Per head and backend: the time of one training step's forward + backward on a ba
 simulators are slow on the big circuits, so they run a smaller batch where noted and the
 comparison is per sample (``batch`` says what ran). Ratios: fused against lightning.qubit per
 training sample (targets: >= 300x angle, >= 1000x amplitude) and the fused VQC training step
-against Classical D8's (target: within 3x).
+against Classical D8's (target: within 3x). The classical and fused heads are timed in interleaved
+rounds (``ROUNDS`` x ``STEPS`` steps), each keeping its best round.
 """
 from __future__ import annotations
 
@@ -36,13 +37,13 @@ def _time(fn, repeats: int) -> float:
     return statistics.median(times)
 
 
-def measure_one(name: str, backend: str, n_actions: int, seed: int, quick: bool) -> dict:
+def _setup(name: str, backend: str, n_actions: int, seed: int, quick: bool):
+    """(train_step, infer, batch) closures for one head on one backend."""
     torch.manual_seed(seed)
     head = make_head(name, n_actions, backend=backend if name in ("angle", "amplitude") else "fused")
     batch = SLOW_BATCH.get((name, backend), BATCH)
     if quick:
         batch = min(batch, 8) if backend != "fused" else batch
-    slow = backend != "fused"
     features = torch.relu(torch.randn(batch, 512))
     teacher = torch.randn(batch, n_actions)
 
@@ -57,20 +58,34 @@ def measure_one(name: str, backend: str, n_actions: int, seed: int, quick: bool)
         with torch.no_grad():
             head(one)
 
-    step = _time(train_step, 1 if slow else 20)
-    latency = _time(infer, 3 if slow else 200)
+    return train_step, infer, batch
+
+
+def _row(name: str, backend: str, batch: int, step: float, latency: float) -> dict:
     return {"head": name, "backend": backend, "batch": batch, "train_step_s": step,
             "train_per_sample_s": step / batch, "train_step_256_s": step / batch * BATCH, "infer_batch1_ms": 1000 * latency}
 
 
+# The fast heads (classical, fused) are timed in interleaved rounds and each keeps its best round's
+# median: this machine's speed drifts by tens of percent within a minute, and a ratio of two
+# timings taken a minute apart measured the drift as much as the heads.
+ROUNDS, STEPS = 5, 20
+
+
 def measure(seed: int = 0, quick: bool = False, n_actions: int = 2) -> dict:
     torch.set_num_threads(2)
-    rows = []
-    for name in ("d512", "d16", "d8"):
-        rows.append(measure_one(name, "torch", n_actions, seed, quick))
-    for name in ("angle", "amplitude"):
-        for backend in ("fused", "default.qubit", "lightning.qubit"):
-            rows.append(measure_one(name, backend, n_actions, seed, quick))
+    fast = [(name, "torch") for name in ("d512", "d16", "d8")] + [(name, "fused") for name in ("angle", "amplitude")]
+    slow = [(name, b) for name in ("angle", "amplitude") for b in ("default.qubit", "lightning.qubit")]
+    setups = {key: _setup(*key, n_actions, seed, quick) for key in fast}
+    best = {key: (float("inf"), float("inf")) for key in fast}
+    for _ in range(2 if quick else ROUNDS):
+        for key, (train_step, infer, _batch) in setups.items():
+            step, latency = _time(train_step, STEPS), _time(infer, 10 * STEPS)
+            best[key] = (min(best[key][0], step), min(best[key][1], latency))
+    rows = [_row(*key, setups[key][2], *best[key]) for key in fast]
+    for key in slow:
+        train_step, infer, batch = _setup(*key, n_actions, seed, quick)
+        rows.append(_row(*key, batch, _time(train_step, 1), _time(infer, 3)))
     by = {(r["head"], r["backend"]): r for r in rows}
     d8 = by[("d8", "torch")]["train_step_256_s"]
     ratios = {}
@@ -79,7 +94,7 @@ def measure(seed: int = 0, quick: bool = False, n_actions: int = 2) -> dict:
         ratios[f"{name}_fused_vs_lightning"] = by[(name, "lightning.qubit")]["train_per_sample_s"] / fused["train_per_sample_s"]
         ratios[f"{name}_fused_vs_default_qubit"] = by[(name, "default.qubit")]["train_per_sample_s"] / fused["train_per_sample_s"]
         ratios[f"{name}_fused_step_over_d8_step"] = fused["train_step_256_s"] / d8
-    return {"rows": rows, "ratios": ratios, "threads": torch.get_num_threads()}
+    return {"rows": rows, "ratios": ratios, "threads": torch.get_num_threads(), "rounds": 2 if quick else ROUNDS}
 
 
 def run(args: argparse.Namespace) -> int:

@@ -11,9 +11,9 @@ after ``episodes`` results, or at the first episode end once ``min_steps`` steps
 (0 = until stopped).
 
 Nothing lost: on SIGINT/SIGTERM (any number of them) the recorder finishes the callback it is in
-and closes the bag properly with every completed step; a write
-error (disk full, permission) stops the recording with a clear message and the bag is cut back to
-its last complete block and closed in place; after SIGKILL, ``vkd bag repair PATH`` does the same.
+and closes the bag properly with every completed step; a write error (disk full, permission) stops
+the recording with a clear message and the bag is cut back to its last complete block and closed in
+place; after SIGKILL, ``vkd bag repair PATH`` does the same.
 """
 from __future__ import annotations
 

@@ -84,6 +84,28 @@ def test_c_kernels_equal_the_torch_simulation_outputs_and_every_gradient(kind, d
 
 
 @pytest.mark.parametrize("kind", ["angle", "amplitude"])
+def test_c_kernels_on_several_threads_equal_one_thread_and_repeat_exactly(kind, monkeypatch):
+    from vkd_policy import circuit_c
+
+    torch.manual_seed(4)
+    n = 8 if kind == "angle" else 9
+    inputs = torch.rand(100, n) * 3 if kind == "angle" else torch.nn.functional.normalize(torch.rand(100, 512), dim=1)
+    weights = torch.rand(2, n, 2) * 6
+    coeffs = torch.randn(100, n)
+    results = {}
+    for threads in (1, 3, 3):
+        monkeypatch.setattr(circuit_c, "THREADS", threads)
+        x, w = inputs.clone().requires_grad_(), weights.clone().requires_grad_()
+        out = circuit_c.circuit(kind, x, w)
+        (out * coeffs).sum().backward()
+        results.setdefault(threads, []).append((out.detach(), w.grad, x.grad))
+    for got, want in zip(results[3][0], results[1][0]):  # tiles split over threads: same up to rounding
+        torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
+    for got, want in zip(results[3][0], results[3][1]):  # same threads, same numbers
+        assert torch.equal(got, want)
+
+
+@pytest.mark.parametrize("kind", ["angle", "amplitude"])
 def test_fused_equals_default_qubit_backprop_on_a_batch(kind):
     torch.manual_seed(7)
     head = make_head(kind, 2).double()

@@ -13,8 +13,10 @@
  * The backward pass is the adjoint method: with lambda = sum_q g_q O_q psi (O_q the read-out
  * diagonal), dL/dtheta of a gate RY(theta) is Re(lambda^dagger J psi) with J = [[0, -1], [1, 0]] on
  * its wire, for psi and lambda right after the gate's layer (the gates of a layer commute with J on
- * other wires); lambda is then carried back through the layer's inverse. The forward pass is
- * recomputed per tile instead of stored.
+ * other wires); lambda is then carried back through the layer's inverse. The states the backward
+ * pass needs come from the forward pass (``save``), or are recomputed per tile when it kept none.
+ * Gates go two wires per pass, and <Z> and lambda's seed are built by signed-sum folding (~3 N
+ * operations per sample, not n N).
  *
  * Compiled twice from this one file (float: suffix _f, double: suffix _d) by including itself.
  */

@@ -39,3 +39,23 @@ def test_bench_render_prints_side_by_side_rates_and_ratios_as_json():
     for r in rows:
         assert r["reference_fps"] > 0 and r["fast_fps"] > 0
         assert abs(r["ratio"] - r["fast_fps"] / r["reference_fps"]) < 1e-9
+
+
+def test_bench_heads_times_every_head_and_backend_side_by_side_as_json():
+    import json
+
+    done = subprocess.run([VKD, "bench", "heads", "--quick", "--json"], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    result = json.loads(done.stdout)
+    rows = {(r["head"], r["backend"]): r for r in result["rows"]}
+    assert set(rows) == {("d512", "torch"), ("d16", "torch"), ("d8", "torch")} | {
+        (h, b) for h in ("angle", "amplitude") for b in ("fused", "default.qubit", "lightning.qubit")}
+    for r in rows.values():
+        assert r["train_step_s"] > 0 and r["infer_batch1_ms"] > 0
+    q = result["ratios"]
+    for h in ("angle", "amplitude"):  # the printed ratios are the rows' own timings
+        fused = rows[(h, "fused")]
+        assert abs(q[f"{h}_fused_vs_lightning"] - rows[(h, "lightning.qubit")]["train_per_sample_s"]
+                   / fused["train_per_sample_s"]) < 1e-9 * q[f"{h}_fused_vs_lightning"]
+        assert abs(q[f"{h}_fused_step_over_d8_step"] - fused["train_step_256_s"]
+                   / rows[("d8", "torch")]["train_step_256_s"]) < 1e-9

@@ -58,7 +58,7 @@ def test_c_kernels_equal_the_torch_simulation_outputs_and_every_gradient(kind, d
 
     assert circuit_c.library() is not None, "the C kernels did not build (is a C compiler installed?)"
     torch.manual_seed(3)
-    n, batch = (8, 37) if kind == "angle" else (9, 37)  # 37: two full tiles of 16 and a partial one
+    n, batch = (8, 37) if kind == "angle" else (9, 37)  # 37: a full tile of 32 and a partial one
     if kind == "angle":
         inputs = torch.rand(batch, n, dtype=dtype) * 2 * math.pi - math.pi
     else:
@@ -79,6 +79,14 @@ def test_c_kernels_equal_the_torch_simulation_outputs_and_every_gradient(kind, d
         assert got.dtype == dtype
         torch.testing.assert_close(got, want, atol=tol * max(1.0, want.abs().max().item()), rtol=0)
     assert results[0][1][1, :, 1].abs().max() == 0  # the last RZ layer cancels in <Z>
+    # a second backward through the same graph recomputes the states (the saved ones went back to the pool)
+    x, w = inputs.clone().requires_grad_(), weights.clone().requires_grad_()
+    out = circuit_c.circuit(kind, x, w)
+    (out * coeffs).sum().backward(retain_graph=True)
+    first = (w.grad.clone(), x.grad.clone())
+    w.grad, x.grad = None, None
+    (out * coeffs).sum().backward()
+    assert torch.equal(w.grad, first[0]) and torch.equal(x.grad, first[1])
     monkeypatch.setenv("VKD_FUSED", "torch")
     assert not circuit_c.usable(inputs, weights)  # the switch to the torch path works
 

@@ -23,7 +23,8 @@ So the only complex step is one elementwise phase; the rest is real batched matr
 
 Two implementations of exactly this: for CPU tensors in float32/float64, C kernels with an adjoint
 backward (:mod:`vkd_policy.circuit_c`: the batch in tiles, each state in cache; the circuit's
-forward + backward 5-8x faster than the torch ops here, a head's training step 2.5-3x); otherwise (GPU, other dtypes, no C compiler, ``VKD_FUSED=torch``) the torch autograd code below.
+forward + backward 5-8x faster than the torch ops here, a head's training step 2.5-3x); otherwise
+(GPU, other dtypes, no C compiler, ``VKD_FUSED=torch``) the torch autograd code below.
 Outputs and gradients of both equal PennyLane's to float precision (tests compare them with each
 other, with ``lightning.qubit`` in float64 and with ``default.qubit``).
 """

@@ -78,7 +78,8 @@ def measure(seed: int = 0, quick: bool = False, n_actions: int = 2) -> dict:
     slow = [(name, b) for name in ("angle", "amplitude") for b in ("default.qubit", "lightning.qubit")]
     setups = {key: _setup(*key, n_actions, seed, quick) for key in fast}
     best = {key: (float("inf"), float("inf")) for key in fast}
-    for _ in range(2 if quick else ROUNDS):
+    rounds = 2 if quick else ROUNDS
+    for _ in range(rounds):
         for key, (train_step, infer, _batch) in setups.items():
             step, latency = _time(train_step, STEPS), _time(infer, 10 * STEPS)
             best[key] = (min(best[key][0], step), min(best[key][1], latency))
@@ -94,7 +95,7 @@ def measure(seed: int = 0, quick: bool = False, n_actions: int = 2) -> dict:
         ratios[f"{name}_fused_vs_lightning"] = by[(name, "lightning.qubit")]["train_per_sample_s"] / fused["train_per_sample_s"]
         ratios[f"{name}_fused_vs_default_qubit"] = by[(name, "default.qubit")]["train_per_sample_s"] / fused["train_per_sample_s"]
         ratios[f"{name}_fused_step_over_d8_step"] = fused["train_step_256_s"] / d8
-    return {"rows": rows, "ratios": ratios, "threads": torch.get_num_threads(), "rounds": 2 if quick else ROUNDS}
+    return {"rows": rows, "ratios": ratios, "threads": torch.get_num_threads(), "rounds": rounds}
 
 
 def run(args: argparse.Namespace) -> int:

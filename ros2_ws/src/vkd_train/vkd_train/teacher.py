@@ -282,15 +282,13 @@ def finetune(env: str, seed: int, student: Student, steps: int, log: Log, work: 
     # finetunes another student and must not pick this one up)
     start_id = state_sha256(student.state_dict())[:12]
     saved = work / f"{stage}_ppo_{start_id}.zip" if work is not None else None
+    policy_kwargs = dict(features_extractor_class=Extractor, normalize_images=False, net_arch=[])
     if saved is not None and saved.is_file():
-        model = PPO.load(saved, env=venv, device="cpu",
-                         custom_objects={"policy_kwargs": dict(features_extractor_class=Extractor,
-                                                               normalize_images=False, net_arch=[])})
+        model = PPO.load(saved, env=venv, device="cpu", custom_objects={"policy_kwargs": policy_kwargs})
         log(stage, status="resumed", env_steps_done=int(model.num_timesteps))
     else:
         model = PPO("CnnPolicy", venv, seed=seed, device="cpu", verbose=0, n_steps=128, batch_size=256, n_epochs=4,
-                    learning_rate=1e-4, clip_range=0.1, ent_coef=0.0,
-                    policy_kwargs=dict(features_extractor_class=Extractor, normalize_images=False, net_arch=[]))
+                    learning_rate=1e-4, clip_range=0.1, ent_coef=0.0, policy_kwargs=policy_kwargs)
         model.policy.features_extractor.net.load_state_dict(student.encoder.state_dict())
         model.policy.action_net.load_state_dict(student.head.action_net.state_dict())
     start, done_before = time.perf_counter(), int(model.num_timesteps)

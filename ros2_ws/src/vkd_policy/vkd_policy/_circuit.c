@@ -15,14 +15,18 @@
  * its wire, for psi and lambda right after the gate's layer (the gates of a layer commute with J on
  * other wires); lambda is then carried back through the layer's inverse. The states the backward
  * pass needs come from the forward pass (``save``), or are recomputed per tile when it kept none.
- * Gates go two wires per pass, and <Z> and lambda's seed are built by signed-sum folding (~3 N
- * operations per sample, not n N).
+ * The last RY layer's gradients come straight from psi and the seed's real factor (half the work),
+ * gates go three wires per pass (fewer passes of a tile through the cache), and <Z> and lambda's
+ * seed are built by signed-sum folding (~3 N operations per sample, not n N).
  *
  * Compiled twice from this one file (float: suffix _f, double: suffix _d) by including itself.
  */
 #ifndef VKD_REAL
 
 #include <math.h>
+#if defined(__AVX512F__)
+#include <immintrin.h>
+#endif
 #include <pthread.h>
 #include <stdlib.h>
 #include <string.h>
@@ -102,8 +106,9 @@ static void VKD_SUF(ry_grad)(const R *restrict l, const R *restrict p, int n, in
         }
 }
 
-/* Layers: wires two at a time (q, q+1) over quads of amplitudes, one pass over memory instead of
- * two (the gates of a layer commute). a quad: k0 (both bits 0), k1 (+ wire q+1), k2 (+ wire q), k3. */
+/* Layers: wires several at a time over quads (two wires) or octets (three, below) of amplitudes,
+ * one pass over memory instead of two or three (the gates of a layer commute). A quad: k0 (both
+ * bits 0), k1 (+ wire q+1), k2 (+ wire q), k3. */
 #define QUADS(N, n, q, ...)                                                                \
     do {                                                                                   \
         int s1_ = 1 << ((n) - 1 - (q)), s2_ = s1_ >> 1;                                    \
@@ -115,55 +120,176 @@ static void VKD_SUF(ry_grad)(const R *restrict l, const R *restrict p, int n, in
             }                                                                              \
     } while (0)
 
+/* one quad of samples (see QUADS) through RY(a) on wire q and RY(b) on wire q+1. Separate restrict
+ * pointers: the compiler then vectorises the TILE loop without run-time overlap checks. */
+static inline void VKD_SUF(ry_quad)(R *restrict x0, R *restrict x1, R *restrict x2, R *restrict x3,
+                                     R ca, R sa, R cb, R sb) {
+    for (int t = 0; t < TILE; t++) {
+        R u0 = x0[t], u1 = x1[t], u2 = x2[t], u3 = x3[t];
+        R v0 = ca * u0 - sa * u2, v2 = sa * u0 + ca * u2, v1 = ca * u1 - sa * u3, v3 = sa * u1 + ca * u3;
+        x0[t] = cb * v0 - sb * v1;
+        x1[t] = sb * v0 + cb * v1;
+        x2[t] = cb * v2 - sb * v3;
+        x3[t] = sb * v2 + cb * v3;
+    }
+}
+
+/* Three wires (q, q+1, q+2) per pass over octets of amplitudes: k + o_q s1 + o_{q+1} s2 + o_{q+2} s3
+ * with octet index o = 4 o_q + 2 o_{q+1} + o_{q+2}. (A pass streams the tile through the cache once:
+ * fewer passes, less traffic.) */
+#define OCTS(N, n, q, ...)                                                                 \
+    do {                                                                                   \
+        int s1_ = 1 << ((n) - 1 - (q)), s2_ = s1_ >> 1, s3_ = s1_ >> 2;                    \
+        for (int base_ = 0; base_ < (N); base_ += 2 * s1_)                                 \
+            for (int k_ = base_; k_ < base_ + s3_; k_++) {                                 \
+                size_t o_[8];                                                              \
+                for (int j_ = 0; j_ < 8; j_++)                                             \
+                    o_[j_] = (size_t)(k_ + (j_ >> 2) * s1_ + ((j_ >> 1) & 1) * s2_ + (j_ & 1) * s3_) * TILE; \
+                __VA_ARGS__                                                                \
+            }                                                                              \
+    } while (0)
+
+/* RY(a), RY(b), RY(c) on the octet's wires (u0..u7 -> r0..r7; cs, sn: the three cos / sin) */
+#define OCT_MATH                                                                                     \
+    R a0 = cs[0] * u0 - sn[0] * u4, a4 = sn[0] * u0 + cs[0] * u4, a1 = cs[0] * u1 - sn[0] * u5;      \
+    R a5 = sn[0] * u1 + cs[0] * u5, a2 = cs[0] * u2 - sn[0] * u6, a6 = sn[0] * u2 + cs[0] * u6;      \
+    R a3 = cs[0] * u3 - sn[0] * u7, a7 = sn[0] * u3 + cs[0] * u7;                                    \
+    R b0 = cs[1] * a0 - sn[1] * a2, b2 = sn[1] * a0 + cs[1] * a2, b1 = cs[1] * a1 - sn[1] * a3;      \
+    R b3 = sn[1] * a1 + cs[1] * a3, b4 = cs[1] * a4 - sn[1] * a6, b6 = sn[1] * a4 + cs[1] * a6;      \
+    R b5 = cs[1] * a5 - sn[1] * a7, b7 = sn[1] * a5 + cs[1] * a7;                                    \
+    R r0 = cs[2] * b0 - sn[2] * b1, r1 = sn[2] * b0 + cs[2] * b1, r2 = cs[2] * b2 - sn[2] * b3;      \
+    R r3 = sn[2] * b2 + cs[2] * b3, r4 = cs[2] * b4 - sn[2] * b5, r5 = sn[2] * b4 + cs[2] * b5;      \
+    R r6 = cs[2] * b6 - sn[2] * b7, r7 = sn[2] * b6 + cs[2] * b7;
+
+/* one octet of a tile, in place (x + o[j]: amplitude j's TILE samples) */
+static inline void VKD_SUF(ry_oct)(R *restrict x0, R *restrict x1, R *restrict x2, R *restrict x3, R *restrict x4,
+                                    R *restrict x5, R *restrict x6, R *restrict x7, const R *cs, const R *sn) {
+    for (int t = 0; t < TILE; t++) {
+        R u0 = x0[t], u1 = x1[t], u2 = x2[t], u3 = x3[t], u4 = x4[t], u5 = x5[t], u6 = x6[t], u7 = x7[t];
+        OCT_MATH
+        x0[t] = r0; x1[t] = r1; x2[t] = r2; x3[t] = r3; x4[t] = r4; x5[t] = r5; x6[t] = r6; x7[t] = r7;
+    }
+}
+
+/* one octet from src (i0..i7) into another tile (d0..d7) */
+static inline void VKD_SUF(ry_oct_to)(const R *restrict i0, const R *restrict i1, const R *restrict i2,
+                                       const R *restrict i3, const R *restrict i4, const R *restrict i5,
+                                       const R *restrict i6, const R *restrict i7, R *restrict d0, R *restrict d1,
+                                       R *restrict d2, R *restrict d3, R *restrict d4, R *restrict d5, R *restrict d6,
+                                       R *restrict d7, const R *cs, const R *sn) {
+    for (int t = 0; t < TILE; t++) {
+        R u0 = i0[t], u1 = i1[t], u2 = i2[t], u3 = i3[t], u4 = i4[t], u5 = i5[t], u6 = i6[t], u7 = i7[t];
+        OCT_MATH
+        d0[t] = r0; d1[t] = r1; d2[t] = r2; d3[t] = r3; d4[t] = r4; d5[t] = r5; d6[t] = r6; d7[t] = r7;
+    }
+}
+
+/* rows [TILE, N] (row-major, one sample per row) -> tile x [N, TILE] */
+static void VKD_SUF(rows_to_tile)(const R *restrict rows, int N, R *restrict x) {
+#if defined(__AVX512F__)
+    if (sizeof(R) == 4 && TILE % 16 == 0 && N % 16 == 0) { /* 16 x 16 blocks transposed in registers */
+        for (int t0 = 0; t0 < TILE; t0 += 16)
+            for (int k0 = 0; k0 < N; k0 += 16) {
+                __m512 r[16], u[16];
+                for (int i = 0; i < 16; i++) r[i] = _mm512_loadu_ps((const float *)(rows + (size_t)(t0 + i) * N + k0));
+                for (int i = 0; i < 16; i += 2) {
+                    u[i] = _mm512_unpacklo_ps(r[i], r[i + 1]);
+                    u[i + 1] = _mm512_unpackhi_ps(r[i], r[i + 1]);
+                }
+                for (int i = 0; i < 16; i += 4) {
+                    r[i] = _mm512_shuffle_ps(u[i], u[i + 2], 0x44);
+                    r[i + 1] = _mm512_shuffle_ps(u[i], u[i + 2], 0xEE);
+                    r[i + 2] = _mm512_shuffle_ps(u[i + 1], u[i + 3], 0x44);
+                    r[i + 3] = _mm512_shuffle_ps(u[i + 1], u[i + 3], 0xEE);
+                }
+                for (int i = 0; i < 4; i++) {
+                    u[i] = _mm512_shuffle_f32x4(r[i], r[i + 4], 0x88);
+                    u[i + 4] = _mm512_shuffle_f32x4(r[i], r[i + 4], 0xDD);
+                    u[i + 8] = _mm512_shuffle_f32x4(r[i + 8], r[i + 12], 0x88);
+                    u[i + 12] = _mm512_shuffle_f32x4(r[i + 8], r[i + 12], 0xDD);
+                }
+                for (int i = 0; i < 8; i++) {
+                    r[i] = _mm512_shuffle_f32x4(u[i], u[i + 8], 0x88);
+                    r[i + 8] = _mm512_shuffle_f32x4(u[i], u[i + 8], 0xDD);
+                }
+                for (int i = 0; i < 16; i++) _mm512_storeu_ps((float *)(x + (size_t)(k0 + i) * TILE + t0), r[i]);
+            }
+        return;
+    }
+#endif
+    /* in blocks of 16 amplitudes: the 16 lines written stay in cache */
+    for (int k0 = 0; k0 < N; k0 += 16) {
+        int k1 = k0 + 16 < N ? k0 + 16 : N;
+        for (int t = 0; t < TILE; t++)
+            for (int k = k0; k < k1; k++) x[(size_t)k * TILE + t] = rows[(size_t)t * N + k];
+    }
+}
+
 /* RY(angle_q) on every wire of the real tiles a (and b, if not NULL); sign -1: the inverse layer */
-static void VKD_SUF(ry_layer)(R *restrict a, R *restrict b, int n, const R *c, const R *s, R sign) {
-    int N = 1 << n, q = 0;
-    for (; q + 1 < n; q += 2) {
+/* RY(angle_q) on every wire of the real tiles a (and b, if not NULL); sign -1: the inverse layer.
+ * With src_a (and src_b): the layer of src_a written to a (the first pass reads src, then in place). */
+static void VKD_SUF(ry_layer_from)(R *a, R *b, const R *src_a, const R *src_b, int n, int first, int wires,
+                                   const R *c, const R *s, R sign) {
+    int N = 1 << n, q = first;
+    for (; q + 2 < wires; q += 3) {
+        R cs[3] = {c[q], c[q + 1], c[q + 2]}, sn[3] = {sign * s[q], sign * s[q + 1], sign * s[q + 2]};
+        for (int h = 0; h < (b ? 2 : 1); h++) {
+            R *x = h ? b : a;
+            const R *src = h ? src_b : src_a;
+            if (src)
+                OCTS(N, n, q, {
+                    VKD_SUF(ry_oct_to)(src + o_[0], src + o_[1], src + o_[2], src + o_[3], src + o_[4], src + o_[5],
+                                       src + o_[6], src + o_[7], x + o_[0], x + o_[1], x + o_[2], x + o_[3], x + o_[4],
+                                       x + o_[5], x + o_[6], x + o_[7], cs, sn);
+                });
+            else
+                OCTS(N, n, q, {
+                    VKD_SUF(ry_oct)(x + o_[0], x + o_[1], x + o_[2], x + o_[3], x + o_[4], x + o_[5], x + o_[6],
+                                    x + o_[7], cs, sn);
+                });
+        }
+        src_a = src_b = NULL;
+    }
+    if (src_a) { /* fewer than 3 wires: copy, then in place */
+        memcpy(a, src_a, sizeof(R) * N * TILE);
+        if (b) memcpy(b, src_b, sizeof(R) * N * TILE);
+    }
+    for (; q + 1 < wires; q += 2) {
         R ca = c[q], sa = sign * s[q], cb = c[q + 1], sb = sign * s[q + 1];
         for (int h = 0; h < (b ? 2 : 1); h++) {
-            R *restrict x = h ? b : a;
-            QUADS(N, n, q, {
-                for (int t = 0; t < TILE; t++) {
-                    R u0 = x[i0 + t], u1 = x[i1 + t], u2 = x[i2 + t], u3 = x[i3 + t];
-                    R v0 = ca * u0 - sa * u2, v2 = sa * u0 + ca * u2, v1 = ca * u1 - sa * u3, v3 = sa * u1 + ca * u3;
-                    x[i0 + t] = cb * v0 - sb * v1;
-                    x[i1 + t] = sb * v0 + cb * v1;
-                    x[i2 + t] = cb * v2 - sb * v3;
-                    x[i3 + t] = sb * v2 + cb * v3;
-                }
-            });
+            R *x = h ? b : a;
+            QUADS(N, n, q, { VKD_SUF(ry_quad)(x + i0, x + i1, x + i2, x + i3, ca, sa, cb, sb); });
         }
     }
-    if (q < n) {
+    if (q < wires) {
         VKD_SUF(ry)(a, n, q, c[q], sign * s[q]);
         if (b) VKD_SUF(ry)(b, n, q, c[q], sign * s[q]);
     }
 }
 
-/* per wire q and sample t: sum over the wire's pairs of (l1 p0 - l0 p1), summed over the real
- * tiles (l, p) and, if lb is not NULL, (lb, pb) too (Re and Im of complex tiles) */
-static void VKD_SUF(ry_layer_grad)(const R *restrict l, const R *restrict p, const R *restrict lb, const R *restrict pb,
-                                   int n, R out[MAX_QUBITS][TILE]) {
+static void VKD_SUF(ry_layer)(R *a, R *b, int n, const R *c, const R *s, R sign) {
+    VKD_SUF(ry_layer_from)(a, b, NULL, NULL, n, 0, n, c, s, sign);
+}
+
+static inline void VKD_SUF(ry_quad_grad)(const R *restrict l0, const R *restrict l1, const R *restrict l2,
+                                          const R *restrict l3, const R *restrict p0, const R *restrict p1,
+                                          const R *restrict p2, const R *restrict p3, R *restrict ga, R *restrict gb) {
+    for (int t = 0; t < TILE; t++) {
+        ga[t] += l2[t] * p0[t] - l0[t] * p2[t] + l3[t] * p1[t] - l1[t] * p3[t]; /* wire q: pairs (0, 2), (1, 3) */
+        gb[t] += l1[t] * p0[t] - l0[t] * p1[t] + l3[t] * p2[t] - l2[t] * p3[t]; /* wire q+1: pairs (0, 1), (2, 3) */
+    }
+}
+
+/* per wire q and sample t: sum over the wire's pairs of (l1 p0 - l0 p1), for real tiles l, p */
+static void VKD_SUF(ry_layer_grad)(const R *restrict l, const R *restrict p, int n, R out[MAX_QUBITS][TILE]) {
     int N = 1 << n, q = 0;
     for (int w = 0; w < n; w++)
         for (int t = 0; t < TILE; t++) out[w][t] = 0;
-    for (; q + 1 < n; q += 2)
-        for (int h = 0; h < (lb ? 2 : 1); h++) {
-            const R *restrict L = h ? lb : l, *restrict P = h ? pb : p;
-            R *restrict ga = out[q], *restrict gb = out[q + 1];
-            QUADS(N, n, q, {
-                for (int t = 0; t < TILE; t++) {
-                    R l0 = L[i0 + t], l1 = L[i1 + t], l2 = L[i2 + t], l3 = L[i3 + t];
-                    R p0 = P[i0 + t], p1 = P[i1 + t], p2 = P[i2 + t], p3 = P[i3 + t];
-                    ga[t] += l2 * p0 - l0 * p2 + l3 * p1 - l1 * p3; /* wire q: pairs (0, 2), (1, 3) */
-                    gb[t] += l1 * p0 - l0 * p1 + l3 * p2 - l2 * p3; /* wire q+1: pairs (0, 1), (2, 3) */
-                }
-            });
-        }
-    if (q < n) {
-        VKD_SUF(ry_grad)(l, p, n, q, out[q]);
-        if (lb) VKD_SUF(ry_grad)(lb, pb, n, q, out[q]);
+    for (; q + 1 < n; q += 2) {
+        R *ga = out[q], *gb = out[q + 1];
+        QUADS(N, n, q, { VKD_SUF(ry_quad_grad)(l + i0, l + i1, l + i2, l + i3, p + i0, p + i1, p + i2, p + i3, ga, gb); });
     }
+    if (q < n) VKD_SUF(ry_grad)(l, p, n, q, out[q]);
 }
 
 /* ev[q][t] = sum_j z_q(j) a[j][t] for every wire q, destroying a: taken wire by wire from the
@@ -196,6 +322,51 @@ static void VKD_SUF(readout)(const tables_t *tb, const R *restrict pr, const R *
     VKD_SUF(signed_sums)(tmp, tb->n, ev);
 }
 
+/* The last RY layer's gradients from the adjoint seed lambda = S' psi (S' real: sum_q g_q times the
+ * read-out sign, per amplitude): per pair of wire q, Re(lambda^dagger J psi) = (S'_1 - S'_0) Re(psi_0^* psi_1),
+ * half the work of the general form and no lambda needed. */
+static void VKD_SUF(seed_grad)(const R *restrict S, const R *restrict pr, const R *restrict pi, int n,
+                               R out[MAX_QUBITS][TILE]) {
+    int N = 1 << n, q = 0;
+    for (int w = 0; w < n; w++)
+        for (int t = 0; t < TILE; t++) out[w][t] = 0;
+    for (; q + 1 < n; q += 2) {
+        R ga[TILE] = {0}, gb[TILE] = {0};
+        QUADS(N, n, q, {
+            for (int t = 0; t < TILE; t++) {
+                R s0 = S[i0 + t], s1 = S[i1 + t], s2 = S[i2 + t], s3 = S[i3 + t];
+                R r0 = pr[i0 + t], r1 = pr[i1 + t], r2 = pr[i2 + t], r3 = pr[i3 + t];
+                R m0 = pi[i0 + t], m1 = pi[i1 + t], m2 = pi[i2 + t], m3 = pi[i3 + t];
+                ga[t] += (s2 - s0) * (r0 * r2 + m0 * m2) + (s3 - s1) * (r1 * r3 + m1 * m3);
+                gb[t] += (s1 - s0) * (r0 * r1 + m0 * m1) + (s3 - s2) * (r2 * r3 + m2 * m3);
+            }
+        });
+        for (int t = 0; t < TILE; t++) {
+            out[q][t] = ga[t];
+            out[q + 1][t] = gb[t];
+        }
+    }
+    if (q < n) {
+        int stride = 1 << (n - 1 - q);
+        for (int base = 0; base < N; base += 2 * stride)
+            for (int k = base; k < base + stride; k++) {
+                size_t i0 = (size_t)k * TILE, i1 = (size_t)(k + stride) * TILE;
+                for (int t = 0; t < TILE; t++)
+                    out[q][t] += (S[i1 + t] - S[i0 + t]) * (pr[i0 + t] * pr[i1 + t] + pi[i0 + t] * pi[i1 + t]);
+            }
+    }
+}
+
+/* lambda = S' psi carried back through the last RY layer (lr, li: the result) */
+static void VKD_SUF(seed_back)(R *restrict lr, R *restrict li, const R *restrict S, const R *restrict pr,
+                               const R *restrict pi, int n, const R *c, const R *s) {
+    for (size_t i = 0; i < ((size_t)TILE << n); i++) {
+        lr[i] = S[i] * pr[i];
+        li[i] = S[i] * pi[i];
+    }
+    VKD_SUF(ry_layer)(lr, li, n, c, s, -1);
+}
+
 typedef struct {
     R c1[MAX_QUBITS], s1[MAX_QUBITS];  /* first RY layer (amplitude; the angle head's joins its embedding) */
     R c2[MAX_QUBITS], s2[MAX_QUBITS];  /* second RY layer */
@@ -213,12 +384,27 @@ static int VKD_SUF(prepare)(VKD_SUF(weights_t) *wt, const tables_t *tb, const R 
         wt->c2[q] = (R)cos(0.5 * w[(1 * n + q) * 2 + 0]);
         wt->s2[q] = (R)sin(0.5 * w[(1 * n + q) * 2 + 0]);
     }
-    for (int k = 0; k < N; k++) {
-        double phi = 0.0;
-        for (int q = 0; q < n; q++) phi += -0.5 * zsign(n, q, tb->perm[k]) * (double)w[(0 * n + q) * 2 + 1];
-        wt->cph[k] = (R)cos(phi);
-        wt->sph[k] = (R)sin(phi);
+    /* e^{i phi(m)}, phi(m) = -1/2 sum_q w[0,q,1] z_q(m), as a product over wires (n cos / sin, not N),
+     * built wire by wire as the lowest bit so far; then taken in ring order */
+    double *er = malloc(sizeof(double) * 2 * N), *ei = er ? er + N : NULL;
+    if (!er) return -1;
+    er[0] = 1.0;
+    ei[0] = 0.0;
+    for (int q = 0, size = 1; q < n; q++, size *= 2) {
+        double h = 0.5 * (double)w[(0 * n + q) * 2 + 1], c = cos(h), s = sin(h);
+        for (int m = size - 1; m >= 0; m--) { /* bit 0: e^{-ih}, bit 1: e^{+ih} */
+            double r = er[m], i = ei[m];
+            er[2 * m] = r * c + i * s;
+            ei[2 * m] = i * c - r * s;
+            er[2 * m + 1] = r * c - i * s;
+            ei[2 * m + 1] = i * c + r * s;
+        }
     }
+    for (int k = 0; k < N; k++) {
+        wt->cph[k] = (R)er[tb->perm[k]];
+        wt->sph[k] = (R)ei[tb->perm[k]];
+    }
+    free(er);
     return 0;
 }
 
@@ -250,7 +436,10 @@ static void VKD_SUF(tile_forward)(int kind, const tables_t *tb, const VKD_SUF(we
                     lo[t] = v * c[q][t];
                 }
             }
-    } else { /* amplitude: the state, then RY(w[0,q,0]) on every wire */
+    } else if (nb == TILE) { /* amplitude, a full tile: the state, then RY(w[0,q,0]) on every wire */
+        VKD_SUF(rows_to_tile)(in + (size_t)b0 * N, N, x);
+        VKD_SUF(ry_layer)(x, NULL, n, wt->c1, wt->s1, 1);
+    } else { /* amplitude, a partial tile (or n < 3) */
         /* transpose [nb, N] -> [N, TILE] in blocks of 16 amplitudes: the 16 lines written stay in cache */
         for (int k0 = 0; k0 < N; k0 += 16) {
             int k1 = k0 + 16 < N ? k0 + 16 : N;
@@ -272,9 +461,7 @@ static void VKD_SUF(tile_forward)(int kind, const tables_t *tb, const VKD_SUF(we
             yi[(size_t)k * TILE + t] = src[t] * sp;
         }
     }
-    memcpy(pr, yr, sizeof(R) * N * TILE);
-    memcpy(pi, yi, sizeof(R) * N * TILE);
-    VKD_SUF(ry_layer)(pr, pi, n, wt->c2, wt->s2, 1);
+    VKD_SUF(ry_layer_from)(pr, pi, yr, yi, n, 0, n, wt->c2, wt->s2, 1);
 }
 
 /* One call's work, split over threads by tiles. save: NULL, or [tiles][5][N][TILE] states
@@ -347,20 +534,15 @@ static void VKD_SUF(backward_tiles)(VKD_SUF(job_t) *job) {
                     d0[t] = v + gt[q][t];
                 }
             }
-        for (int j = 0; j < N; j++) {
-            size_t k = (size_t)tb->perm[j] * TILE;
-            const R *sj = S + (size_t)j * TILE;
-            for (int t = 0; t < TILE; t++) {
-                lr[k + t] = sj[t] * pr[k + t];
-                li[k + t] = sj[t] * pi[k + t];
-            }
-        }
+        R *Sp = cz; /* S' = S in psi's order */
+        for (int j = 0; j < N; j++)
+            memcpy(Sp + (size_t)tb->perm[j] * TILE, S + (size_t)j * TILE, sizeof(R) * TILE);
         /* second RY layer: gradients, then lambda back through it */
         R acc[MAX_QUBITS][TILE];
-        VKD_SUF(ry_layer_grad)(lr, pr, li, pi, n, acc);
+        VKD_SUF(seed_grad)(Sp, pr, pi, n, acc);
         for (int q = 0; q < n; q++)
             for (int t = 0; t < TILE; t++) job->g2[q] += acc[q][t];
-        VKD_SUF(ry_layer)(lr, li, n, wt->c2, wt->s2, -1);
+        VKD_SUF(seed_back)(lr, li, Sp, pr, pi, n, wt->c2, wt->s2);
         /* the phase: dL/dw[0,q,1] = sum_k z_q(perm[k]) (lr yi - li yr); then lambda back to x's basis (real part) */
         for (int k = 0; k < N; k++) {
             R cp = wt->cph[k], sp = wt->sph[k];
@@ -375,7 +557,7 @@ static void VKD_SUF(backward_tiles)(VKD_SUF(job_t) *job) {
         for (int q = 0; q < n; q++)
             for (int t = 0; t < TILE; t++) job->gz[q] += ez[q][t];
         /* first RY layer (amplitude) or the embedding's RY (angle): same gradient form on real states */
-        VKD_SUF(ry_layer_grad)(mu, x, NULL, NULL, n, acc);
+        VKD_SUF(ry_layer_grad)(mu, x, n, acc);
         for (int q = 0; q < n; q++) {
             for (int t = 0; t < TILE; t++) job->g1[q] += acc[q][t];
             if (kind == 0 && job->grad_in)

@@ -153,6 +153,41 @@ def test_all_zero_features_into_the_amplitude_head_give_the_uniform_state_not_na
     torch.testing.assert_close(psi[[0, 2]], mixed[[0, 2]] / mixed[[0, 2]].norm(dim=1, keepdim=True))
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_amplitude_training_path_normalising_in_the_kernel_equals_circuit_inputs_then_the_circuit(dtype):
+    """Training on frozen features, the amplitude head hands the raw features to the C kernel, which
+    normalises them (zero rule included): same logits and weight gradients as the explicit path."""
+    from vkd_policy import circuit_c, fused
+
+    torch.manual_seed(5)
+    head = make_head("amplitude", 3).to(dtype)
+    features = torch.relu(torch.randn(45, 512, dtype=dtype)) * 4  # a full tile and a partial one
+    features[[2, 40]] = 0  # zero rows, in both tiles
+    features[7] *= 1e-6
+    coeffs = torch.randn(45, 3, dtype=dtype)
+    calls = []
+    real = circuit_c.CircuitFunction.apply
+    try:
+        circuit_c.CircuitFunction.apply = lambda kind, *a: calls.append(kind) or real(kind, *a)
+        out = head(features)
+    finally:
+        circuit_c.CircuitFunction.apply = real
+    assert calls == ["amplitude_raw"]  # the kernel path ran
+    (out * coeffs).sum().backward()
+    got = (out.detach(), head.weights.grad.clone(), head.readout.weight.grad.clone())
+    head.zero_grad()
+    z = fused.amplitude_circuit(head.circuit_inputs(features), head.weights)
+    want_out = head.readout(z)
+    (want_out * coeffs).sum().backward()
+    want = (want_out.detach(), head.weights.grad, head.readout.weight.grad)
+    tol = 1e-12 if dtype == torch.float64 else 1e-5
+    for g, w in zip(got, want):
+        torch.testing.assert_close(g, w, atol=tol * max(1.0, w.abs().max().item()), rtol=0)
+    assert torch.isfinite(got[1]).all()
+    with pytest.raises(ValueError, match="no input gradient"):
+        circuit_c.circuit("amplitude_raw", features.clone().requires_grad_(), head.weights)
+
+
 def test_unknown_head_or_backend_is_refused():
     with pytest.raises(ValueError, match="unknown head"):
         make_head("d4", 2)

@@ -34,6 +34,7 @@
 #define TILE 32
 #define MAX_QUBITS 12
 #define MAX_THREADS 16
+#define ZERO_NORM 1e-12 /* = vkd_policy.heads.ZERO_NORM */
 
 typedef struct {
     int n, N;
@@ -225,7 +226,6 @@ static void VKD_SUF(rows_to_tile)(const R *restrict rows, int N, R *restrict x) 
     }
 }
 
-/* RY(angle_q) on every wire of the real tiles a (and b, if not NULL); sign -1: the inverse layer */
 /* RY(angle_q) on every wire of the real tiles a (and b, if not NULL); sign -1: the inverse layer.
  * With src_a (and src_b): the layer of src_a written to a (the first pass reads src, then in place). */
 static void VKD_SUF(ry_layer_from)(R *a, R *b, const R *src_a, const R *src_b, int n, int first, int wires,
@@ -413,6 +413,26 @@ static void VKD_SUF(release)(VKD_SUF(weights_t) *wt) {
     free(wt->sph);
 }
 
+/* Each sample (column t < nb) of the tile divided by its L2 norm; a norm below ZERO_NORM gives the
+ * uniform state (the rule of vkd_policy.heads: AmplitudeEmbedding of phi = 0 would divide by 0). */
+static void VKD_SUF(normalise)(R *restrict x, int N, int nb) {
+    R ss[TILE] = {0}, scale[TILE];
+    for (int k = 0; k < N; k++)
+        for (int t = 0; t < TILE; t++) ss[t] += x[(size_t)k * TILE + t] * x[(size_t)k * TILE + t];
+    int zero = 0;
+    for (int t = 0; t < TILE; t++) {
+        R norm = (R)sqrt((double)ss[t]);
+        scale[t] = t < nb && norm >= (R)ZERO_NORM ? (R)1 / norm : 0;
+        zero |= t < nb && norm < (R)ZERO_NORM;
+    }
+    for (int k = 0; k < N; k++)
+        for (int t = 0; t < TILE; t++) x[(size_t)k * TILE + t] *= scale[t];
+    if (zero)
+        for (int t = 0; t < nb; t++)
+            if ((R)sqrt((double)ss[t]) < (R)ZERO_NORM)
+                for (int k = 0; k < N; k++) x[(size_t)k * TILE + t] = (R)(1.0 / sqrt((double)N));
+}
+
 /* One tile forward: x (real state after the embedding / first RY), y (after ring + phase),
  * p (final state) as [Re | Im] halves of N * TILE each. nb <= TILE samples are real, the rest 0. */
 static void VKD_SUF(tile_forward)(int kind, const tables_t *tb, const VKD_SUF(weights_t) *wt, const R *w,
@@ -436,21 +456,22 @@ static void VKD_SUF(tile_forward)(int kind, const tables_t *tb, const VKD_SUF(we
                     lo[t] = v * c[q][t];
                 }
             }
-    } else if (nb == TILE) { /* amplitude, a full tile: the state, then RY(w[0,q,0]) on every wire */
-        VKD_SUF(rows_to_tile)(in + (size_t)b0 * N, N, x);
-        VKD_SUF(ry_layer)(x, NULL, n, wt->c1, wt->s1, 1);
-    } else { /* amplitude, a partial tile (or n < 3) */
-        /* transpose [nb, N] -> [N, TILE] in blocks of 16 amplitudes: the 16 lines written stay in cache */
-        for (int k0 = 0; k0 < N; k0 += 16) {
-            int k1 = k0 + 16 < N ? k0 + 16 : N;
-            for (int t = 0; t < TILE; t++) {
-                const R *row = in + (size_t)(b0 + t) * N;
-                if (t < nb)
-                    for (int k = k0; k < k1; k++) x[(size_t)k * TILE + t] = row[k];
-                else
-                    for (int k = k0; k < k1; k++) x[(size_t)k * TILE + t] = 0;
+    } else { /* amplitude: the state (kind 2: normalised here), then RY(w[0,q,0]) on every wire */
+        if (nb == TILE) {
+            VKD_SUF(rows_to_tile)(in + (size_t)b0 * N, N, x);
+        } else { /* a partial tile: transpose [nb, N] -> [N, TILE] in blocks of 16 amplitudes */
+            for (int k0 = 0; k0 < N; k0 += 16) {
+                int k1 = k0 + 16 < N ? k0 + 16 : N;
+                for (int t = 0; t < TILE; t++) {
+                    const R *row = in + (size_t)(b0 + t) * N;
+                    if (t < nb)
+                        for (int k = k0; k < k1; k++) x[(size_t)k * TILE + t] = row[k];
+                    else
+                        for (int k = k0; k < k1; k++) x[(size_t)k * TILE + t] = 0;
+                }
             }
         }
+        if (kind == 2) VKD_SUF(normalise)(x, N, nb);
         VKD_SUF(ry_layer)(x, NULL, n, wt->c1, wt->s1, 1);
     }
     for (int k = 0; k < N; k++) {
@@ -563,7 +584,7 @@ static void VKD_SUF(backward_tiles)(VKD_SUF(job_t) *job) {
             if (kind == 0 && job->grad_in)
                 for (int t = 0; t < nb; t++) job->grad_in[(size_t)(b0 + t) * n + q] = acc[q][t];
         }
-        if (kind == 1 && job->grad_in) { /* dL/dstate = 2 RY1^T mu */
+        if (kind == 1 && job->grad_in) { /* dL/dstate = 2 RY1^T mu (kind 2: no input gradient) */
             VKD_SUF(ry_layer)(mu, NULL, n, wt->c1, wt->s1, -1);
             for (int t = 0; t < nb; t++)
                 for (int k = 0; k < N; k++) job->grad_in[(size_t)(b0 + t) * N + k] = 2 * mu[(size_t)k * TILE + t];

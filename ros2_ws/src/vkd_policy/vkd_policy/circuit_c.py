@@ -25,7 +25,9 @@ import torch
 from vkd_env import cbuild
 
 SOURCE_BYTES = Path(__file__).with_name("_circuit.c").read_bytes()  # read at import (see vkd_env.raster)
-KINDS = {"angle": 0, "amplitude": 1}
+# amplitude_raw: the amplitude circuit on raw features, normalised in the kernel (with the zero
+# rule of vkd_policy.heads); for features that need no gradient (a frozen encoder's)
+KINDS = {"angle": 0, "amplitude": 1, "amplitude_raw": 2}
 SUFFIX = {torch.float32: "_f", torch.float64: "_d"}
 _LIB: list = []  # [library or None], once per process
 # Threads per call. 1: torch's OpenMP workers keep spinning on the other core for a while after
@@ -80,11 +82,14 @@ def _check(code: int, what: str) -> None:
 
 
 class CircuitFunction(torch.autograd.Function):
-    """<Z_q> [B, n] of the ``kind`` circuit; inputs are angles [B, n] or states [B, 2^n]."""
+    """<Z_q> [B, n] of the ``kind`` circuit; inputs are angles [B, n], states [B, 2^n] or (amplitude_raw)
+    unnormalised features [B, 2^n]."""
 
     @staticmethod
     def forward(ctx, kind: str, inputs: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
         lib = library()
+        if kind == "amplitude_raw" and ctx.needs_input_grad[1]:
+            raise ValueError("amplitude_raw computes no input gradient: normalise the features first (circuit_inputs)")
         inputs, weights = inputs.detach().contiguous(), weights.detach().contiguous()
         batch, n = inputs.shape[0], weights.shape[1]
         out = torch.empty(batch, n, dtype=inputs.dtype)

@@ -39,7 +39,7 @@ import time
 import torch
 from torch import nn
 
-from vkd_policy import fused
+from vkd_policy import circuit_c, fused
 
 FEATURES = 512
 HEAD_NAMES = ("d512", "d16", "d8", "angle", "amplitude")
@@ -163,9 +163,16 @@ class VQCHead(nn.Module):
         return cached[2]
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
-        inputs = self.circuit_inputs(features)
-        start = time.perf_counter()
-        z = self.expectations(inputs)
+        if (self.kind == "amplitude" and self.backend == "fused" and torch.is_grad_enabled() and not features.requires_grad
+                and self.weights.requires_grad and circuit_c.usable(features, self.weights)):
+            # training on a frozen encoder's features: the C kernel normalises them itself (same rule
+            # as circuit_inputs), which saves the three torch ops of circuit_inputs per step
+            start = time.perf_counter()
+            z = circuit_c.circuit("amplitude_raw", features, self.weights)
+        else:
+            inputs = self.circuit_inputs(features)
+            start = time.perf_counter()
+            z = self.expectations(inputs)
         self.quantum_seconds += time.perf_counter() - start
         return self.readout(z)
 

@@ -44,6 +44,27 @@ def test_a_resumed_bootstrap_continues_on_the_whole_aggregate_as_if_never_stoppe
         assert resumed[-1]["aggregate_frames"] == len(round0["obs"]) > 0
 
 
+def test_a_state_teacher_trained_with_vecnormalize_labels_raw_states_as_its_policy_sees_them():
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    from vkd_train.teacher import StateTeacher, state_logits
+
+    venv = VecNormalize(make_vec_env("Acrobot-v1", n_envs=2, seed=0), norm_obs=True, norm_reward=True, clip_obs=2.0)
+    model = PPO("MlpPolicy", venv, seed=0, device="cpu", n_steps=64, batch_size=64, n_epochs=1)
+    model.learn(256)  # statistics away from (0, 1), clipping active
+    states = np.random.default_rng(0).normal(0, 3, size=(50, 6))
+    norm = {"mean": venv.obs_rms.mean, "var": venv.obs_rms.var, "epsilon": np.asarray(venv.epsilon),
+            "clip": np.asarray(venv.clip_obs)}
+    seen = torch.as_tensor(venv.normalize_obs(states), dtype=torch.float32)  # what the policy saw in training
+    with torch.no_grad():
+        want = model.policy.get_distribution(seen).distribution.logits.numpy()
+    np.testing.assert_allclose(StateTeacher(model, norm).logits(states), want, rtol=1e-5, atol=1e-6)
+    raw = state_logits(model, states)  # a bare model: no normalisation
+    assert np.abs(raw - want).max() > 1e-3
+
+
 def test_vkd_evaluate_a_shipped_teacher_is_deterministic_and_reports_every_episode():
     cmd = [VKD, "evaluate", "--policy", str(ROOT / "models/teachers/cartpole_seed1.pt"), "--env", "cartpole",
            "--episodes", "3", "--seed", "5", "--json"]

@@ -2,13 +2,15 @@
 
 ``staged`` (the paper's Acrobot route; vkd uses it for both envs):
 
-1. **state RL**: stable-baselines3 PPO on the v1 state env with RL-Zoo-style hyperparameters;
+1. **state RL**: stable-baselines3 PPO on the v1 state env with RL-Zoo-style hyperparameters
+   (Acrobot with the zoo's VecNormalize; the teacher keeps its observation statistics);
 2. **visual bootstrap**: DAgger. A pixel student (NatureCNN with ``preprocess="invert_diff"`` + a linear
    policy layer) imitates the state teacher: round 0 is driven by the teacher with epsilon-random
    actions (labels stay the teacher's), later rounds by the greedy student; every visited state is
    labelled with the teacher's logits; the student trains on the aggregate with cross-entropy to the
-   teacher's action plus KL to its distribution (Adam). The best round (by a 20-episode check on
-   held-out seeds) is kept;
+   teacher's action plus KL to its distribution (Adam). Rounds stop once a 20-episode check on
+   held-out seeds reaches the env's target (``CHECK_TARGET``; Acrobot: not before a round driven by
+   the student, ``MIN_ROUNDS``); the best round by that check is kept;
 3. **pixel-space finetuning**: PPO in the pixel env starting from the bootstrapped student, run
    only when the bootstrap misses the target (``--finetune-steps``), kept only if it improves.
 
@@ -42,16 +44,23 @@ from vkd_train.evaluation import evaluate
 
 PREPROCESS = "invert_diff"  # see vkd_policy.encoder
 STATE_IDS = {"cartpole": "CartPole-v1", "acrobot": "Acrobot-v1"}
-# RL-Zoo-style PPO settings (hyperparams/ppo.yml); Acrobot without VecNormalize so the teacher
-# labels raw states (measured here: -81.8 +- 10.4 after 2e5 steps).
+# RL-Zoo-style PPO settings (hyperparams/ppo.yml). Acrobot as the zoo has it, with VecNormalize
+# (observations and rewards) and 1e6 steps (measured here, seed 0: -72.3 +- 13.0 after 7e5 steps;
+# without it -81.8 +- 10.4 after 2e5 and still ~-82 after 4e5). The teacher labels raw states: its
+# observation statistics are frozen with it (``StateTeacher``).
 STATE_PPO = {
-    "cartpole": dict(n_envs=8, steps=100_000, kwargs=dict(n_steps=32, batch_size=256, gae_lambda=0.8, gamma=0.98,
-                                                         n_epochs=20, ent_coef=0.0, learning_rate=1e-3, clip_range=0.2)),
-    "acrobot": dict(n_envs=16, steps=200_000, kwargs=dict(n_steps=256, gae_lambda=0.94, gamma=0.99, n_epochs=4,
-                                                         ent_coef=0.0)),
+    "cartpole": dict(n_envs=8, steps=100_000, normalize=False,
+                     kwargs=dict(n_steps=32, batch_size=256, gae_lambda=0.8, gamma=0.98, n_epochs=20, ent_coef=0.0,
+                                 learning_rate=1e-3, clip_range=0.2)),
+    "acrobot": dict(n_envs=16, steps=1_000_000, normalize=True,
+                    kwargs=dict(n_steps=256, gae_lambda=0.94, gamma=0.99, n_epochs=4, ent_coef=0.0)),
 }
 # bootstrap stop: the 20-episode check must reach this before the target-size final evaluation
-CHECK_TARGET = {"cartpole": 495.0, "acrobot": -90.0}
+# (Acrobot: close to its state teacher, ~-73; the 20-episode check's standard error is ~3)
+CHECK_TARGET = {"cartpole": 495.0, "acrobot": -78.0}
+# ... and not before this many rounds: on Acrobot, round 0 (driven by the teacher) can pass the check
+# and still fail on states only the student visits (measured: -75.9 +- 28.3 over 100 episodes)
+MIN_ROUNDS = {"cartpole": 1, "acrobot": 2}
 
 
 def tqdm_callback(total: int, desc: str, save_to: Path | None = None, save_every: int = 0):
@@ -102,28 +111,56 @@ class Log:
         print(f"[teacher] {event}: {shown}", flush=True)
 
 
-def state_teacher(env: str, seed: int, work: Path, log: Log):
+class StateTeacher:
+    """A state-based PPO teacher and, if it was trained with VecNormalize, its frozen observation
+    statistics: ``logits(states)`` takes raw env states."""
+
+    def __init__(self, model, obs_norm: dict | None = None):
+        self.model, self.obs_norm = model, obs_norm
+
+    def logits(self, states: np.ndarray) -> np.ndarray:
+        obs = np.asarray(states, dtype=np.float64)
+        if self.obs_norm is not None:
+            n = self.obs_norm
+            obs = np.clip((obs - n["mean"]) / np.sqrt(n["var"] + n["epsilon"]), -n["clip"], n["clip"])
+        with torch.no_grad():
+            return self.model.policy.get_distribution(torch.as_tensor(obs, dtype=torch.float32)).distribution.logits.numpy()
+
+
+def state_teacher(env: str, seed: int, work: Path, log: Log) -> StateTeacher:
     from stable_baselines3 import PPO
     from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.vec_env import VecNormalize
 
-    path = work / "state_teacher.zip"
-    if path.is_file():
-        log("state_teacher", status="resumed", path=str(path))
-        return PPO.load(path, device="cpu")
+    path, norm_path = work / "state_teacher.zip", work / "state_teacher_obs_norm.json"
     cfg = STATE_PPO[env]
+    if path.is_file() and (norm_path.is_file() or not cfg["normalize"]):
+        log("state_teacher", status="resumed", path=str(path))
+        obs_norm = {k: np.asarray(v) for k, v in json.loads(norm_path.read_text()).items()} if cfg["normalize"] else None
+        return StateTeacher(PPO.load(path, device="cpu"), obs_norm)
     venv = make_vec_env(STATE_IDS[env], n_envs=cfg["n_envs"], seed=seed)
+    if cfg["normalize"]:
+        venv = VecNormalize(venv, norm_obs=True, norm_reward=True, gamma=cfg["kwargs"]["gamma"])
     model = PPO("MlpPolicy", venv, seed=seed, device="cpu", verbose=0, **cfg["kwargs"])
     start = time.perf_counter()
     model.learn(cfg["steps"], callback=tqdm_callback(cfg["steps"], "state teacher (PPO)"))
-    model.save(path)
+    obs_norm = None
+    if cfg["normalize"]:
+        obs_norm = {"mean": venv.obs_rms.mean, "var": venv.obs_rms.var, "epsilon": np.asarray(venv.epsilon),
+                    "clip": np.asarray(venv.clip_obs)}
+        tmp = norm_path.with_suffix(".tmp")
+        tmp.write_text(json.dumps({k: np.asarray(v).tolist() for k, v in obs_norm.items()}))
+        tmp.replace(norm_path)
+    model.save(path)  # last: a state_teacher.zip means the teacher (and its statistics) are complete
     log("state_teacher", status="trained", env_steps=cfg["steps"], wall_s=round(time.perf_counter() - start, 1))
-    return model
+    return StateTeacher(model, obs_norm)
 
 
-def state_logits(model, states: np.ndarray) -> np.ndarray:
-    with torch.no_grad():
-        obs = torch.as_tensor(states, dtype=torch.float32)
-        return model.policy.get_distribution(obs).distribution.logits.numpy()
+def state_logits(teacher, states: np.ndarray) -> np.ndarray:
+    """The state teacher's action logits at raw env states (a ``StateTeacher`` or a bare SB3 PPO model)."""
+    if isinstance(teacher, StateTeacher):
+        return teacher.logits(states)
+    return StateTeacher(teacher).logits(states)
 
 
 class Student(torch.nn.Module):
@@ -227,7 +264,7 @@ def bootstrap(env: str, seed: int, teacher, work: Path, log: Log, rounds: int, u
         if missing:
             log("bootstrap", status="warning", message=f"no saved data for rounds {missing} (an older work dir): "
                 "the aggregate continues without them")
-        if best_score >= CHECK_TARGET[env]:
+        if best_score >= CHECK_TARGET[env] and start_round >= min(MIN_ROUNDS[env], rounds):
             return best
     for r in range(start_round, rounds):
         t0 = time.perf_counter()
@@ -252,7 +289,7 @@ def bootstrap(env: str, seed: int, teacher, work: Path, log: Log, rounds: int, u
         tmp.replace(work / f"dagger_round{r:02d}.pt")
         log("bootstrap", round=r, frames=len(all_obs), loss=round(loss, 4), check_mean=round(check["mean"], 1),
             check_std=round(check["std"], 1), wall_s=round(time.perf_counter() - t0, 1))
-        if best_score >= CHECK_TARGET[env]:
+        if best_score >= CHECK_TARGET[env] and r + 1 >= MIN_ROUNDS[env]:
             break
     return best
 
@@ -321,6 +358,8 @@ def run(args: argparse.Namespace) -> int:
     config = {"env": args.env, "seed": args.seed, "route": args.route, "rounds": args.rounds,
               "updates": args.updates, "finetune_steps": args.finetune_steps, "direct_steps": args.direct_steps}
     config["preprocess"] = PREPROCESS
+    if args.route == "staged":  # a work dir's state teacher must be this one (older work dirs: another)
+        config["state_teacher"] = {k: STATE_PPO[args.env][k] for k in ("steps", "normalize")}
     saved = work / "config.json"
     # --rounds, --finetune-steps and --direct-steps only bound what is still to come: a resume may
     # raise them (e.g. more DAgger rounds for a seed that missed its target); the rest must match.

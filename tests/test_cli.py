@@ -52,6 +52,9 @@ def test_bench_heads_times_every_head_and_backend_side_by_side_as_json():
         (h, b) for h in ("angle", "amplitude") for b in ("fused", "default.qubit", "lightning.qubit")}
     for r in rows.values():
         assert r["train_step_s"] > 0 and r["infer_batch1_ms"] > 0
+    for key in [("d512", "torch"), ("d16", "torch"), ("d8", "torch"), ("angle", "fused"), ("amplitude", "fused")]:
+        t = rows[key]["threads"]  # each fast head in its fastest use of the same cores
+        assert 1 <= t["torch"] <= result["cores"] and 1 <= t["kernel"] <= result["cores"]
     q = result["ratios"]
     for h in ("angle", "amplitude"):  # the printed ratios are the rows' own timings
         fused = rows[(h, "fused")]

@@ -45,26 +45,29 @@ def _distill(bag, out, head, seed=0, extra=()):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("head", ["d8", "angle"])
-def test_distill_writes_a_complete_deterministic_result(bag, tmp_path, head):
+@pytest.mark.parametrize("head,threads", [("d8", "1"), ("angle", "1"), ("amplitude", "2")])
+def test_distill_writes_a_complete_deterministic_result(bag, tmp_path, head, threads):
     path, teacher = bag
-    a = _distill(path, tmp_path / "a", head)
-    b = _distill(path, tmp_path / "b", head)
+    a = _distill(path, tmp_path / "a", head, extra=("--threads", threads))
+    b = _distill(path, tmp_path / "b", head, extra=("--threads", threads))
     for key in ("selected", "final", "best", "drift", "losses", "head_parameters"):
         assert a[key] == b[key], key
     assert a["selected"] == max(a["final"], a["best"]) and math.isclose(a["drift"], a["selected"] - a["final"])
     assert len(a["evaluations"]) == 2 and all(len(e["returns"]) == 2 for e in a["evaluations"])
-    assert a["head_parameters"] == {"d8": 4875, "angle": 4163}[head]
+    assert a["head_parameters"] == {"d8": 4875, "angle": 4163, "amplitude": 66}[head]
     assert a["reduction_vs_d512"] == pytest.approx(100 * (1 - a["head_parameters"] / 33027))
     assert a["dataset"]["sha256"] and a["teacher"]["encoder_sha256"]
-    assert (a["quantum_seconds"] > 0) == (head == "angle") and 0 <= a["quantum_fraction"] <= 1
+    assert (a["quantum_seconds"] > 0) == (head != "d8") and 0 <= a["quantum_fraction"] <= 1
     assert (tmp_path / "a" / "best.pt").is_file() and (tmp_path / "a" / "final.pt").is_file()
     from vkd_policy import load_policy
 
     student = load_policy(tmp_path / "a" / "final.pt", teacher=teacher)
     assert student.metadata["head"] == head
-    c = _distill(path, tmp_path / "c", head, seed=1)
+    c = _distill(path, tmp_path / "c", head, seed=1, extra=("--threads", threads))
     assert c["losses"] != a["losses"]
+    if threads != "1":  # the C kernels split over threads: the same training up to float rounding
+        one = _distill(path, tmp_path / "one", head, extra=("--threads", "1"))
+        assert one["losses"] == pytest.approx(a["losses"], rel=1e-4)
 
 
 @pytest.mark.slow

@@ -126,7 +126,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="VQC simulator (VQC heads only)")
     p.add_argument("--teacher", default=None, help="teacher checkpoint (default: the one the bags name)")
     p.add_argument("--threads", type=int, default=1,
-                   help="torch CPU threads (default 1: more threads on busy cores slow these small steps down)")
+                   help="CPU threads (default 1: more threads on busy cores slow these small steps down); "
+                        "torch's, and for a VQC head on the fused C kernels the kernels' during training")
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--force", action="store_true", help="replace an existing result in --out")
     p.set_defaults(func=_target("vkd_train.distill:run"))

@@ -33,7 +33,7 @@ import torch.nn.functional as F
 
 from vkd_env.envs import ENV_IDS
 from vkd_env.errors import VkdError
-from vkd_policy import count_parameters, make_head
+from vkd_policy import circuit_c, count_parameters, make_head
 from vkd_policy.policy import Policy, load_policy, save_head
 from vkd_train import dataset as ds
 from vkd_train.evaluation import evaluate
@@ -163,6 +163,14 @@ def distill(cfg: dict, progress: bool = True) -> dict:
     else:
         opt = torch.optim.Adam(head.parameters(), lr=lr)
     timer = CircuitTimer(head) if quantum else None
+    # --threads N: torch's threads; for the VQC heads' training steps on the C kernels, the kernels'
+    # instead (torch then runs one: its idle OpenMP workers would spin against the kernel threads)
+    threads = cfg.get("threads", 1)
+    split = quantum and cfg["backend"] == "fused" and threads > 1 and circuit_c.library() is not None
+
+    def training_threads(training: bool) -> None:
+        torch.set_num_threads(1 if training and split else threads)
+        circuit_c.THREADS = threads if training and split else 1
     features = torch.as_tensor(data.features)
     targets = torch.as_tensor(data.logits)
     gen = torch.Generator().manual_seed(cfg["seed"])
@@ -170,6 +178,7 @@ def distill(cfg: dict, progress: bool = True) -> dict:
     policy = Policy(teacher.encoder, head, {**teacher.metadata, "head": cfg["head"]})
 
     def evaluate_now(epoch: int) -> dict:
+        training_threads(False)
         head.eval()
         t0, q0 = time.perf_counter(), getattr(head, "quantum_seconds", 0.0)
         r = evaluate(policy.act, env_name, cfg["eval_episodes"], cfg["eval_seed"])
@@ -191,6 +200,7 @@ def distill(cfg: dict, progress: bool = True) -> dict:
     train_seconds, losses = 0.0, []
     head.train()
     for epoch in range(1, cfg["epochs"] + 1):
+        training_threads(True)
         t0 = time.perf_counter()
         order = torch.randperm(len(features), generator=gen)
         total = 0.0
@@ -216,6 +226,7 @@ def distill(cfg: dict, progress: bool = True) -> dict:
             bar.update(1)
     if bar is not None:
         bar.close()
+    training_threads(False)
     save("final.pt")
     final = evals[-1]
     selected = max(final["mean"], best["mean"])

@@ -22,6 +22,10 @@ def test_the_committed_sample_bag_reads_and_names_its_teacher():
     info = json.loads(out)
     assert info["episodes"] == 3 and info["env_id"] == "vkd/AcrobotPixels-v0"
     assert info["teacher"].endswith("models/teachers/acrobot_seed0.pt")
+    import hashlib  # recorded by the shipped teacher itself (a retrained teacher needs a re-recorded sample)
+
+    shipped = Path(__file__).parents[1] / "models/teachers/acrobot_seed0.pt"
+    assert info["teacher_sha256"] == hashlib.sha256(shipped.read_bytes()).hexdigest()
 
 
 def test_user_mistakes_give_usage_errors_not_tracebacks():

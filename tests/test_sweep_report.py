@@ -53,6 +53,13 @@ def test_sweep_runs_the_grid_resumes_and_reports_failures_then_report_tables(tmp
     assert "| 4875 |" in t3 and "| 4163 |" in t3
     assert (out / "budget.png").stat().st_size > 10_000 and (out / "tradeoff.png").stat().st_size > 10_000
     assert (out / "table2.csv").read_text().startswith("env,head,n,selected_mean")
+    # a retrained teacher (another file) for a recorded bag: refused before any run, nothing touched
+    (tmp_path / "teachers/acrobot_seed1.pt").write_bytes((tmp_path / "teachers/acrobot_seed0.pt").read_bytes())
+    before = sorted(p.stat().st_mtime_ns for p in (tmp_path / "results").rglob("*"))
+    stale = subprocess.run([VKD, "sweep", str(conf)], capture_output=True, text=True, timeout=300)
+    assert stale.returncode != 0 and "recorded by another teacher" in stale.stderr, stale.stdout + stale.stderr
+    assert "Traceback" not in stale.stderr and "move" in stale.stderr
+    assert sorted(p.stat().st_mtime_ns for p in (tmp_path / "results").rglob("*")) == before
 
 
 @pytest.mark.slow

@@ -87,16 +87,25 @@ def _resolve(template: str, **kw) -> Path:
 
 
 def ensure_bags(cfg: dict) -> None:
-    """Record the KD bag of every (env, teacher seed) that does not exist yet."""
+    """Record the KD bag of every (env, teacher seed) that does not exist yet; refuse, before any
+    run, a bag that another teacher recorded (e.g. after retraining the teachers)."""
+    from vkd_train.record import file_sha256
+
     for env in cfg["envs"]:
         for seed in cfg["teacher_seeds"]:
             bag = _resolve(cfg["bags"], env=env, teacher_seed=seed)
+            teacher = _resolve(cfg["teachers"], env=env, teacher_seed=seed)
             if (bag / "metadata.yaml").is_file():
+                prov = bag / "vkd_provenance.json"
+                recorded = json.loads(prov.read_text()).get("teacher_sha256") if prov.is_file() else None
+                if recorded and teacher.is_file() and recorded != file_sha256(teacher):
+                    raise VkdError(f"{bag} was recorded by another teacher than {teacher} (sha256 {recorded[:12]}...)",
+                                   f"move {bag} away (the sweep then records it again with this teacher), "
+                                   "or point `teachers` at the checkpoint that recorded it")
                 continue
             if bag.exists():
                 raise VkdError(f"{bag} exists but is not a finished bag",
                                f"repair it (`vkd bag repair {bag}`) or remove it, then rerun the sweep")
-            teacher = _resolve(cfg["teachers"], env=env, teacher_seed=seed)
             cmd = [sys.executable, "-m", "vkd_train.cli", "record", "--teacher", str(teacher), "--env", env,
                    "--steps", str(cfg["record"]["steps"]), "--seed", str(cfg["record"].get("seed", 0)),
                    "--out", str(bag)]
@@ -186,9 +195,9 @@ def run(args: argparse.Namespace) -> int:
     todo = [r for r in runs if not (r.out(root) / "result.json").is_file()]
     print(f"[sweep] {len(runs)} runs in {root}: {len(runs) - len(todo)} done, {len(todo)} to run "
           f"({args.executor}, {args.jobs} jobs)", flush=True)
+    ensure_bags(cfg)  # first: a refused bag leaves the results folder as it was
     root.mkdir(parents=True, exist_ok=True)
     (root / "sweep.yaml").write_text(yaml.safe_dump(cfg, sort_keys=False))
-    ensure_bags(cfg)
     failures = []
     start = time.perf_counter()
     with tqdm(total=len(todo), desc="sweep", unit="run") as bar:

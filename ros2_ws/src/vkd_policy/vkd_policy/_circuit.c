@@ -485,8 +485,9 @@ static void VKD_SUF(tile_forward)(int kind, const tables_t *tb, const VKD_SUF(we
     VKD_SUF(ry_layer_from)(pr, pi, yr, yi, n, 0, n, wt->c2, wt->s2, 1);
 }
 
-/* One call's work, split over threads by tiles. save: NULL, or [tiles][5][N][TILE] states
- * (x, y Re, y Im, psi Re, psi Im) written by the forward pass and read by the backward pass. */
+/* One call's work, split over threads by tiles. save: NULL, or [tiles][3][N][TILE] states (x, psi Re,
+ * psi Im) written by the forward pass and read by the backward pass (y = ring + phase of x is not
+ * kept: the backward pass takes it from x on the fly, and 3 arrays a tile stay in L2 where 5 did not). */
 typedef struct {
     int kind, B;
     const tables_t *tb;
@@ -501,12 +502,13 @@ typedef struct {
 static void VKD_SUF(forward_tiles)(VKD_SUF(job_t) *job) {
     const tables_t *tb = job->tb;
     int n = tb->n, N = tb->N;
-    R *buf = malloc(sizeof(R) * (size_t)N * TILE * (job->save ? 1 : 6)), *tmp = buf;
+    size_t NT = (size_t)N * TILE;
+    R *buf = malloc(sizeof(R) * NT * (job->save ? 3 : 6)); /* y Re, y Im, read-out scratch [, x, psi] */
     if (!buf) { job->failed = 1; return; }
+    R *yr = buf, *yi = buf + NT, *tmp = buf + 2 * NT;
     for (int tile = job->tile_begin; tile < job->tile_end; tile++) {
         int b0 = tile * TILE, nb = job->B - b0 < TILE ? job->B - b0 : TILE;
-        R *x = job->save ? job->save + (size_t)tile * 5 * N * TILE : buf + (size_t)N * TILE;
-        R *yr = x + N * TILE, *yi = yr + N * TILE, *pr = yi + N * TILE, *pi = pr + N * TILE;
+        R *x = job->save ? job->save + (size_t)tile * 3 * NT : buf + 3 * NT, *pr = x + NT, *pi = pr + NT;
         VKD_SUF(tile_forward)(job->kind, tb, job->wt, job->w, job->in, b0, nb, x, yr, yi, pr, pi);
         R ev[MAX_QUBITS][TILE];
         VKD_SUF(readout)(tb, pr, pi, tmp, ev);
@@ -524,19 +526,18 @@ static void VKD_SUF(backward_tiles)(VKD_SUF(job_t) *job) {
     if (!buf) { job->failed = 1; return; }
     for (int tile = job->tile_begin; tile < job->tile_end; tile++) {
         int b0 = tile * TILE, nb = job->B - b0 < TILE ? job->B - b0 : TILE;
-        const R *x, *yr, *yi, *pr, *pi;
+        const R *x, *pr, *pi;
         R *lr = buf, *li = lr + N * TILE, *mu = li + N * TILE, *cz = mu + N * TILE;
         if (job->saved) {
-            x = job->saved + (size_t)tile * 5 * N * TILE;
+            x = job->saved + (size_t)tile * 3 * N * TILE;
+            pr = x + N * TILE;
         } else { /* recompute the forward states */
             R *xs = cz + N * TILE;
             VKD_SUF(tile_forward)(kind, tb, wt, job->w, job->in, b0, nb, xs, xs + N * TILE, xs + 2 * N * TILE,
                                   xs + 3 * N * TILE, xs + 4 * N * TILE);
             x = xs;
+            pr = xs + 3 * N * TILE;
         }
-        yr = x + N * TILE;
-        yi = yr + N * TILE;
-        pr = yi + N * TILE;
         pi = pr + N * TILE;
         /* lambda = sum_q g_q O_q psi */
         R gt[MAX_QUBITS][TILE];
@@ -564,12 +565,13 @@ static void VKD_SUF(backward_tiles)(VKD_SUF(job_t) *job) {
         for (int q = 0; q < n; q++)
             for (int t = 0; t < TILE; t++) job->g2[q] += acc[q][t];
         VKD_SUF(seed_back)(lr, li, Sp, pr, pi, n, wt->c2, wt->s2);
-        /* the phase: dL/dw[0,q,1] = sum_k z_q(perm[k]) (lr yi - li yr); then lambda back to x's basis (real part) */
+        /* the phase: dL/dw[0,q,1] = sum_k z_q(perm[k]) (lr yi - li yr) with y[k] = x[perm[k]] e^{i phi_k};
+         * then lambda back to x's basis (real part) */
         for (int k = 0; k < N; k++) {
             R cp = wt->cph[k], sp = wt->sph[k];
             size_t i = (size_t)k * TILE, j = (size_t)tb->perm[k] * TILE;
             for (int t = 0; t < TILE; t++) {
-                cz[j + t] = lr[i + t] * yi[i + t] - li[i + t] * yr[i + t];
+                cz[j + t] = x[j + t] * (lr[i + t] * sp - li[i + t] * cp);
                 mu[j + t] = cp * lr[i + t] + sp * li[i + t];
             }
         }

@@ -3,7 +3,7 @@
 For CPU tensors in float32 or float64, ``fused.angle_circuit`` and ``fused.amplitude_circuit`` run
 here: one C call for the forward pass and one for the adjoint backward pass, samples in tiles of
 32 (amplitude-major) so that each gate is a vector loop over samples and a tile's states stay in
-cache. The forward pass keeps the states the backward pass needs (5 x 2^n values per sample) when
+cache. The forward pass keeps the states the backward pass needs (3 x 2^n values per sample) when
 a gradient is wanted. The kernels can share the tiles out over threads (``THREADS``; the weight
 gradients are then summed in a fixed order: same threads, same numbers); one is the default.
 
@@ -93,11 +93,11 @@ class CircuitFunction(torch.autograd.Function):
         inputs, weights = inputs.detach().contiguous(), weights.detach().contiguous()
         batch, n = inputs.shape[0], weights.shape[1]
         out = torch.empty(batch, n, dtype=inputs.dtype)
-        # the states the backward pass needs, kept instead of recomputed (5 x 2^n values per sample)
+        # the states the backward pass needs, kept instead of recomputed (3 x 2^n values per sample)
         save = None
         if ctx.needs_input_grad[1] or ctx.needs_input_grad[2]:
             tile = lib.vkd_circuit_tile()
-            save = _take_buffer(-(-batch // tile) * 5 * 2 ** n * tile, inputs.dtype)
+            save = _take_buffer(-(-batch // tile) * 3 * 2 ** n * tile, inputs.dtype)
         threads = THREADS or torch.get_num_threads()
         _check(getattr(lib, f"vkd_circuit_forward{SUFFIX[inputs.dtype]}")(
             KINDS[kind], n, batch, inputs.data_ptr(), weights.data_ptr(), out.data_ptr(),

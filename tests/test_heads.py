@@ -113,6 +113,34 @@ def test_c_kernels_on_several_threads_equal_one_thread_and_repeat_exactly(kind, 
         assert torch.equal(got, want)
 
 
+def _circuit_on_two_threads(kind_inputs_weights):
+    from vkd_policy import circuit_c
+
+    kind, inputs, weights = kind_inputs_weights
+    before, circuit_c.THREADS = circuit_c.THREADS, 2
+    try:
+        w = weights.clone().requires_grad_()
+        out = circuit_c.circuit(kind, inputs, w)
+        out.sum().backward()
+        return out.detach(), w.grad
+    finally:
+        circuit_c.THREADS = before
+
+
+def test_c_kernel_threads_work_in_a_forked_child_after_the_parent_used_them():
+    """Sweeps fork worker processes: a child inherits none of the parent's kernel worker threads and
+    must neither wait for them nor compute less."""
+    import multiprocessing
+
+    torch.manual_seed(6)
+    job = ("amplitude", torch.nn.functional.normalize(torch.rand(100, 512), dim=1), torch.rand(2, 9, 2) * 6)
+    here = _circuit_on_two_threads(job)  # the parent's workers exist now
+    with multiprocessing.get_context("fork").Pool(1) as pool:
+        there = pool.apply_async(_circuit_on_two_threads, (job,)).get(timeout=120)
+    for a, b in zip(here, there):
+        assert torch.equal(a, b)
+
+
 @pytest.mark.parametrize("kind", ["angle", "amplitude"])
 def test_fused_equals_default_qubit_backprop_on_a_batch(kind):
     torch.manual_seed(7)

@@ -19,6 +19,9 @@
  * gates go three wires per pass (fewer passes of a tile through the cache), and <Z> and lambda's
  * seed are built by signed-sum folding (~3 N operations per sample, not n N).
  *
+ * Tiles can be shared out over threads: the calling thread and workers kept between calls (see
+ * dispatch); scratch memory comes from the calling thread.
+ *
  * Compiled twice from this one file (float: suffix _f, double: suffix _d) by including itself.
  */
 #ifndef VKD_REAL
@@ -28,6 +31,11 @@
 #include <immintrin.h>
 #endif
 #include <pthread.h>
+#include <sched.h>
+#include <stdatomic.h>
+#include <stdint.h>
+#include <time.h>
+#include <unistd.h>
 #include <stdlib.h>
 #include <string.h>
 
@@ -42,8 +50,6 @@ typedef struct {
 } tables_t;
 
 int vkd_circuit_tile(void) { return TILE; }
-
-static int zsign(int n, int q, int k) { return 1 - 2 * ((k >> (n - 1 - q)) & 1); }
 
 static void make_tables(tables_t *tb, int n) {
     int N = 1 << n;
@@ -66,6 +72,90 @@ static const tables_t *get_tables(int n) {
     if (tables[n].n != n) make_tables(&tables[n], n);
     pthread_mutex_unlock(&lock);
     return &tables[n];
+}
+
+/* Worker threads, kept between calls: a thread created per call cost 10-130 us here (more when the
+ * other core had gone idle), twice per training step. A worker spins for SPIN_NS after its task
+ * (a training loop calls again within a millisecond), then sleeps on a condition variable. One
+ * call at a time uses the pool (``dispatch``); a forked child starts with none (pid check). */
+#define SPIN_NS 300000L
+
+typedef void *(*task_fn)(void *);
+static struct {
+    pthread_mutex_t dispatch, lock;
+    pthread_cond_t wake;
+    pid_t pid;
+    int workers;
+    pthread_t ids[MAX_THREADS];
+    task_fn fn[MAX_THREADS];
+    void *arg[MAX_THREADS];
+    atomic_uint task_gen[MAX_THREADS]; /* worker i has a task in generation task_gen[i] */
+    unsigned start_gen[MAX_THREADS];   /* the generation when worker i was started */
+    atomic_uint gen;
+    atomic_int pending;
+} pool = {PTHREAD_MUTEX_INITIALIZER, PTHREAD_MUTEX_INITIALIZER, PTHREAD_COND_INITIALIZER};
+
+static long elapsed_ns(const struct timespec *t0) {
+    struct timespec t;
+    clock_gettime(CLOCK_MONOTONIC, &t);
+    return (t.tv_sec - t0->tv_sec) * 1000000000L + (t.tv_nsec - t0->tv_nsec);
+}
+
+static void *pool_worker(void *index) {
+    int i = (int)(intptr_t)index;
+    unsigned seen = pool.start_gen[i]; /* not gen itself: it may have moved on before this line runs */
+    for (;;) {
+        struct timespec t0;
+        clock_gettime(CLOCK_MONOTONIC, &t0);
+        for (int spins = 0; atomic_load(&pool.gen) == seen; spins++) {
+            if ((spins & 63) == 63 && elapsed_ns(&t0) > SPIN_NS) {
+                pthread_mutex_lock(&pool.lock);
+                while (atomic_load(&pool.gen) == seen) pthread_cond_wait(&pool.wake, &pool.lock);
+                pthread_mutex_unlock(&pool.lock);
+                break;
+            }
+        }
+        seen = atomic_load(&pool.gen);
+        if (atomic_load(&pool.task_gen[i]) == seen) { /* else: no task for it this time */
+            pool.fn[i](pool.arg[i]);
+            atomic_fetch_sub(&pool.pending, 1);
+        }
+    }
+    return NULL;
+}
+
+/* Runs fn(args[j]) for j < count: j = 0 on the calling thread, the others on pool workers (or here,
+ * if a worker cannot be started). */
+static void dispatch(int count, task_fn fn, void *args, size_t stride) {
+    pthread_mutex_lock(&pool.dispatch);
+    if (pool.pid != getpid()) { /* first use, or a forked child: no workers of its own */
+        pool.pid = getpid();
+        pool.workers = 0;
+        pthread_mutex_init(&pool.lock, NULL);
+        pthread_cond_init(&pool.wake, NULL);
+    }
+    while (pool.workers < count - 1) {
+        pool.start_gen[pool.workers] = atomic_load(&pool.gen);
+        if (pthread_create(&pool.ids[pool.workers], NULL, pool_worker, (void *)(intptr_t)pool.workers) != 0) break;
+        pthread_detach(pool.ids[pool.workers]);
+        pool.workers++;
+    }
+    int remote = count - 1 < pool.workers ? count - 1 : pool.workers;
+    unsigned next = atomic_load(&pool.gen) + 1;
+    atomic_store(&pool.pending, remote);
+    for (int j = 0; j < remote; j++) {
+        pool.fn[j] = fn;
+        pool.arg[j] = (char *)args + stride * (j + 1);
+        atomic_store(&pool.task_gen[j], next); /* after fn and arg: a worker that sees it sees them */
+    }
+    pthread_mutex_lock(&pool.lock);
+    atomic_store(&pool.gen, next);
+    pthread_cond_broadcast(&pool.wake);
+    pthread_mutex_unlock(&pool.lock);
+    fn(args);
+    for (int j = remote + 1; j < count; j++) fn((char *)args + stride * j); /* no worker for these */
+    while (atomic_load(&pool.pending) > 0) sched_yield();
+    pthread_mutex_unlock(&pool.dispatch);
 }
 
 #define VKD_REAL float
@@ -494,8 +584,9 @@ typedef struct {
     const VKD_SUF(weights_t) *wt;
     const R *in, *w, *g;
     R *out, *grad_in, *save;
+    R *buf; /* this job's scratch (allocated by the calling thread: see run) */
     const R *saved;
-    int tile_begin, tile_end, failed;
+    int tile_begin, tile_end;
     double g1[MAX_QUBITS], gz[MAX_QUBITS], g2[MAX_QUBITS];
 } VKD_SUF(job_t);
 
@@ -503,8 +594,7 @@ static void VKD_SUF(forward_tiles)(VKD_SUF(job_t) *job) {
     const tables_t *tb = job->tb;
     int n = tb->n, N = tb->N;
     size_t NT = (size_t)N * TILE;
-    R *buf = malloc(sizeof(R) * NT * (job->save ? 3 : 6)); /* y Re, y Im, read-out scratch [, x, psi] */
-    if (!buf) { job->failed = 1; return; }
+    R *buf = job->buf; /* y Re, y Im, read-out scratch [, x, psi] */
     R *yr = buf, *yi = buf + NT, *tmp = buf + 2 * NT;
     for (int tile = job->tile_begin; tile < job->tile_end; tile++) {
         int b0 = tile * TILE, nb = job->B - b0 < TILE ? job->B - b0 : TILE;
@@ -515,15 +605,13 @@ static void VKD_SUF(forward_tiles)(VKD_SUF(job_t) *job) {
         for (int q = 0; q < n; q++)
             for (int t = 0; t < nb; t++) job->out[(size_t)(b0 + t) * n + q] = ev[q][t];
     }
-    free(buf);
 }
 
 static void VKD_SUF(backward_tiles)(VKD_SUF(job_t) *job) {
     const tables_t *tb = job->tb;
     const VKD_SUF(weights_t) *wt = job->wt;
     int n = tb->n, N = tb->N, kind = job->kind;
-    R *buf = malloc(sizeof(R) * (size_t)N * TILE * (job->saved ? 4 : 9));
-    if (!buf) { job->failed = 1; return; }
+    R *buf = job->buf; /* lambda Re, Im, mu, cz [, recomputed x, y, psi] */
     for (int tile = job->tile_begin; tile < job->tile_end; tile++) {
         int b0 = tile * TILE, nb = job->B - b0 < TILE ? job->B - b0 : TILE;
         const R *x, *pr, *pi;
@@ -592,32 +680,33 @@ static void VKD_SUF(backward_tiles)(VKD_SUF(job_t) *job) {
                 for (int k = 0; k < N; k++) job->grad_in[(size_t)(b0 + t) * N + k] = 2 * mu[(size_t)k * TILE + t];
         }
     }
-    free(buf);
 }
 
 static void *VKD_SUF(forward_thread)(void *job) { VKD_SUF(forward_tiles)(job); return NULL; }
 static void *VKD_SUF(backward_thread)(void *job) { VKD_SUF(backward_tiles)(job); return NULL; }
 
-/* Runs the tiles of ``base`` on up to ``threads`` threads (the caller's thread included); returns
- * the number of jobs (their accumulators to be summed by the caller). */
-static int VKD_SUF(run)(VKD_SUF(job_t) *jobs, const VKD_SUF(job_t) *base, int threads, void *(*body)(void *)) {
+/* Runs the tiles of ``base`` on up to ``threads`` threads (the caller's thread included), each with
+ * ``scratch`` values of scratch space; returns the number of jobs (their accumulators to be summed
+ * by the caller), or -1 when out of memory. The scratch is allocated here, by the calling thread:
+ * a fresh thread's own large malloc went to a new arena and cost page faults on every call. */
+static int VKD_SUF(run)(VKD_SUF(job_t) *jobs, const VKD_SUF(job_t) *base, int threads, size_t scratch,
+                        void *(*body)(void *), R **mem) {
     int tiles = (base->B + TILE - 1) / TILE;
     if (threads > tiles) threads = tiles;
     if (threads < 1) threads = 1;
     if (threads > MAX_THREADS) threads = MAX_THREADS;
-    pthread_t ids[MAX_THREADS];
-    int started[MAX_THREADS] = {0};
+    *mem = malloc(sizeof(R) * scratch * threads);
+    if (!*mem) return -1;
     for (int j = 0; j < threads; j++) {
         jobs[j] = *base;
         jobs[j].tile_begin = tiles * j / threads;
         jobs[j].tile_end = tiles * (j + 1) / threads;
+        jobs[j].buf = *mem + scratch * j;
     }
-    for (int j = 1; j < threads; j++) started[j] = pthread_create(&ids[j], NULL, body, &jobs[j]) == 0;
-    body(&jobs[0]);
-    for (int j = 1; j < threads; j++) {
-        if (started[j]) pthread_join(ids[j], NULL);
-        else body(&jobs[j]); /* no thread: do its share here */
-    }
+    if (threads == 1)
+        body(&jobs[0]);
+    else
+        dispatch(threads, body, jobs, sizeof(jobs[0]));
     return threads;
 }
 
@@ -630,8 +719,10 @@ int VKD_SUF(vkd_circuit_forward)(int kind, int n, int B, const R *in, const R *w
     VKD_SUF(job_t) base = {0}, jobs[MAX_THREADS];
     base.kind = kind; base.B = B; base.tb = tb; base.wt = &wt; base.in = in; base.w = w;
     base.out = out; base.save = save;
-    int used = VKD_SUF(run)(jobs, &base, threads, VKD_SUF(forward_thread)), failed = 0;
-    for (int j = 0; j < used; j++) failed |= jobs[j].failed;
+    R *mem = NULL;
+    int used = VKD_SUF(run)(jobs, &base, threads, (size_t)tb->N * TILE * (save ? 3 : 6), VKD_SUF(forward_thread), &mem);
+    int failed = used < 0;
+    free(mem);
     VKD_SUF(release)(&wt);
     return failed ? -1 : 0;
 }
@@ -647,7 +738,9 @@ int VKD_SUF(vkd_circuit_backward)(int kind, int n, int B, const R *in, const R *
     VKD_SUF(job_t) base = {0}, jobs[MAX_THREADS];
     base.kind = kind; base.B = B; base.tb = tb; base.wt = &wt; base.in = in; base.w = w; base.g = g;
     base.grad_in = grad_in; base.saved = saved;
-    int used = VKD_SUF(run)(jobs, &base, threads, VKD_SUF(backward_thread)), failed = 0;
+    R *mem = NULL;
+    int used = VKD_SUF(run)(jobs, &base, threads, (size_t)tb->N * TILE * (saved ? 4 : 9), VKD_SUF(backward_thread), &mem);
+    int failed = used < 0;
     for (int q = 0; q < n; q++) {
         double g1 = 0, gz = 0, g2 = 0; /* summed in job order: the same result for any timing */
         for (int j = 0; j < used; j++) { g1 += jobs[j].g1[q]; gz += jobs[j].gz[q]; g2 += jobs[j].g2[q]; }
@@ -656,7 +749,7 @@ int VKD_SUF(vkd_circuit_backward)(int kind, int n, int B, const R *in, const R *
         grad_w[(1 * n + q) * 2 + 0] = g2;
         grad_w[(1 * n + q) * 2 + 1] = 0.0; /* the second RZ layer cancels in <Z> */
     }
-    for (int j = 0; j < used; j++) failed |= jobs[j].failed;
+    free(mem);
     VKD_SUF(release)(&wt);
     return failed ? -1 : 0;
 }

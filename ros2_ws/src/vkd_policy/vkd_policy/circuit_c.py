@@ -6,6 +6,7 @@ here: one C call for the forward pass and one for the adjoint backward pass, sam
 cache. The forward pass keeps the states the backward pass needs (3 x 2^n values per sample) when
 a gradient is wanted. The kernels can share the tiles out over threads (``THREADS``; the weight
 gradients are then summed in a fixed order: same threads, same numbers); one is the default.
+The kernels' worker threads survive a fork: a forked child (a sweep's worker) starts its own.
 
 Same circuit, same identities and the same results as the torch path in :mod:`vkd_policy.fused`
 (tests compare both with each other and with PennyLane's ``lightning.qubit``); the torch path
@@ -30,10 +31,12 @@ SOURCE_BYTES = Path(__file__).with_name("_circuit.c").read_bytes()  # read at im
 KINDS = {"angle": 0, "amplitude": 1, "amplitude_raw": 2}
 SUFFIX = {torch.float32: "_f", torch.float64: "_d"}
 _LIB: list = []  # [library or None], once per process
-# Threads per call. 1: torch's OpenMP workers keep spinning on the other core for a while after
-# each of its parallel ops, and a second kernel thread competing with them made a training step
-# slower, not faster (measured, angle / amplitude head at 2 torch threads: 2.3 / 3.4 ms with one
-# kernel thread, 2.7-6.3 / 4.6-6.3 ms with two). 0: torch.get_num_threads().
+# Threads per call: the calling thread and worker threads that the kernels keep between calls
+# (they spin for 0.3 ms after a task, then sleep). 1 by default: a sweep runs one job per core.
+# ``vkd distill --threads N`` uses N in its training steps and torch one thread there: torch's idle
+# OpenMP workers spin as well, and kernel threads competing with them made steps slower. Measured,
+# training step at batch 256 with torch on one thread, one -> two kernel threads: angle 1.05 ->
+# 0.74-0.80 ms, amplitude 1.18-1.43 -> 0.75 ms (a thread created per call instead: no gain).
 THREADS = 1
 
 

@@ -22,6 +22,11 @@ if "AMENT_PREFIX_PATH" not in os.environ and INSTALL.is_dir():
         str(p) for p in sorted(INSTALL.iterdir()) if (p / "share" / "ament_index").is_dir()
     )
 VENV_BIN = Path(sys.executable).parent
+# A shell starts background jobs (`make test &`) with SIGINT ignored, and children inherit that: the
+# Ctrl-C tests would then test nothing. The tests' processes get SIGINT's default (exec resets a
+# handled signal to its default; an ignored one stays ignored).
+if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 os.environ["PATH"] = f"{VENV_BIN}{os.pathsep}{os.environ['PATH']}"
 
 

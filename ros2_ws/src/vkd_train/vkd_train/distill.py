@@ -171,6 +171,7 @@ def distill(cfg: dict, progress: bool = True) -> dict:
     def training_threads(training: bool) -> None:
         torch.set_num_threads(1 if training and split else threads)
         circuit_c.THREADS = threads if training and split else 1
+
     features = torch.as_tensor(data.features)
     targets = torch.as_tensor(data.logits)
     gen = torch.Generator().manual_seed(cfg["seed"])

@@ -45,8 +45,8 @@ from vkd_train.evaluation import evaluate
 PREPROCESS = "invert_diff"  # see vkd_policy.encoder
 STATE_IDS = {"cartpole": "CartPole-v1", "acrobot": "Acrobot-v1"}
 # RL-Zoo-style PPO settings (hyperparams/ppo.yml). Acrobot as the zoo has it, with VecNormalize
-# (observations and rewards) and 1e6 steps (measured here, seed 0: -72.3 +- 13.0 after 7e5 steps;
-# without it -81.8 +- 10.4 after 2e5 and still ~-82 after 4e5). The teacher labels raw states: its
+# (observations and rewards) and 1e6 steps (measured here, seed 0, greedy: -69.7 +- 10.2 after 1e6
+# steps; without it -81.8 +- 10.4 after 2e5 and still ~-82 after 4e5). The teacher labels raw states: its
 # observation statistics are frozen with it (``StateTeacher``).
 STATE_PPO = {
     "cartpole": dict(n_envs=8, steps=100_000, normalize=False,

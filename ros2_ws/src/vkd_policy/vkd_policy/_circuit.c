@@ -275,10 +275,10 @@ static inline void VKD_SUF(ry_oct_to)(const R *restrict i0, const R *restrict i1
     }
 }
 
-/* rows [TILE, N] (row-major, one sample per row) -> tile x [N, TILE] */
-static void VKD_SUF(rows_to_tile)(const R *restrict rows, int N, R *restrict x) {
+/* rows [nb, N] (row-major, one sample per row) -> tile x [N, TILE], samples nb.. of the tile 0 */
+static void VKD_SUF(rows_to_tile)(const R *restrict rows, int N, int nb, R *restrict x) {
 #if defined(__AVX512F__)
-    if (sizeof(R) == 4 && TILE % 16 == 0 && N % 16 == 0) { /* 16 x 16 blocks transposed in registers */
+    if (sizeof(R) == 4 && nb == TILE && TILE % 16 == 0 && N % 16 == 0) { /* 16 x 16 blocks in registers */
         for (int t0 = 0; t0 < TILE; t0 += 16)
             for (int k0 = 0; k0 < N; k0 += 16) {
                 __m512 r[16], u[16];
@@ -312,16 +312,16 @@ static void VKD_SUF(rows_to_tile)(const R *restrict rows, int N, R *restrict x) 
     for (int k0 = 0; k0 < N; k0 += 16) {
         int k1 = k0 + 16 < N ? k0 + 16 : N;
         for (int t = 0; t < TILE; t++)
-            for (int k = k0; k < k1; k++) x[(size_t)k * TILE + t] = rows[(size_t)t * N + k];
+            for (int k = k0; k < k1; k++) x[(size_t)k * TILE + t] = t < nb ? rows[(size_t)t * N + k] : 0;
     }
 }
 
 /* RY(angle_q) on every wire of the real tiles a (and b, if not NULL); sign -1: the inverse layer.
  * With src_a (and src_b): the layer of src_a written to a (the first pass reads src, then in place). */
-static void VKD_SUF(ry_layer_from)(R *a, R *b, const R *src_a, const R *src_b, int n, int first, int wires,
-                                   const R *c, const R *s, R sign) {
-    int N = 1 << n, q = first;
-    for (; q + 2 < wires; q += 3) {
+static void VKD_SUF(ry_layer_from)(R *a, R *b, const R *src_a, const R *src_b, int n, const R *c, const R *s,
+                                   R sign) {
+    int N = 1 << n, q = 0;
+    for (; q + 2 < n; q += 3) {
         R cs[3] = {c[q], c[q + 1], c[q + 2]}, sn[3] = {sign * s[q], sign * s[q + 1], sign * s[q + 2]};
         for (int h = 0; h < (b ? 2 : 1); h++) {
             R *x = h ? b : a;
@@ -344,21 +344,21 @@ static void VKD_SUF(ry_layer_from)(R *a, R *b, const R *src_a, const R *src_b, i
         memcpy(a, src_a, sizeof(R) * N * TILE);
         if (b) memcpy(b, src_b, sizeof(R) * N * TILE);
     }
-    for (; q + 1 < wires; q += 2) {
+    for (; q + 1 < n; q += 2) {
         R ca = c[q], sa = sign * s[q], cb = c[q + 1], sb = sign * s[q + 1];
         for (int h = 0; h < (b ? 2 : 1); h++) {
             R *x = h ? b : a;
             QUADS(N, n, q, { VKD_SUF(ry_quad)(x + i0, x + i1, x + i2, x + i3, ca, sa, cb, sb); });
         }
     }
-    if (q < wires) {
+    if (q < n) {
         VKD_SUF(ry)(a, n, q, c[q], sign * s[q]);
         if (b) VKD_SUF(ry)(b, n, q, c[q], sign * s[q]);
     }
 }
 
 static void VKD_SUF(ry_layer)(R *a, R *b, int n, const R *c, const R *s, R sign) {
-    VKD_SUF(ry_layer_from)(a, b, NULL, NULL, n, 0, n, c, s, sign);
+    VKD_SUF(ry_layer_from)(a, b, NULL, NULL, n, c, s, sign);
 }
 
 static inline void VKD_SUF(ry_quad_grad)(const R *restrict l0, const R *restrict l1, const R *restrict l2,
@@ -507,19 +507,21 @@ static void VKD_SUF(release)(VKD_SUF(weights_t) *wt) {
  * uniform state (the rule of vkd_policy.heads: AmplitudeEmbedding of phi = 0 would divide by 0). */
 static void VKD_SUF(normalise)(R *restrict x, int N, int nb) {
     R ss[TILE] = {0}, scale[TILE];
+    unsigned char zero[TILE];
+    int any_zero = 0;
     for (int k = 0; k < N; k++)
         for (int t = 0; t < TILE; t++) ss[t] += x[(size_t)k * TILE + t] * x[(size_t)k * TILE + t];
-    int zero = 0;
     for (int t = 0; t < TILE; t++) {
         R norm = (R)sqrt((double)ss[t]);
+        zero[t] = t < nb && norm < (R)ZERO_NORM;
         scale[t] = t < nb && norm >= (R)ZERO_NORM ? (R)1 / norm : 0;
-        zero |= t < nb && norm < (R)ZERO_NORM;
+        any_zero |= zero[t];
     }
     for (int k = 0; k < N; k++)
         for (int t = 0; t < TILE; t++) x[(size_t)k * TILE + t] *= scale[t];
-    if (zero)
+    if (any_zero)
         for (int t = 0; t < nb; t++)
-            if ((R)sqrt((double)ss[t]) < (R)ZERO_NORM)
+            if (zero[t])
                 for (int k = 0; k < N; k++) x[(size_t)k * TILE + t] = (R)(1.0 / sqrt((double)N));
 }
 
@@ -547,20 +549,7 @@ static void VKD_SUF(tile_forward)(int kind, const tables_t *tb, const VKD_SUF(we
                 }
             }
     } else { /* amplitude: the state (kind 2: normalised here), then RY(w[0,q,0]) on every wire */
-        if (nb == TILE) {
-            VKD_SUF(rows_to_tile)(in + (size_t)b0 * N, N, x);
-        } else { /* a partial tile: transpose [nb, N] -> [N, TILE] in blocks of 16 amplitudes */
-            for (int k0 = 0; k0 < N; k0 += 16) {
-                int k1 = k0 + 16 < N ? k0 + 16 : N;
-                for (int t = 0; t < TILE; t++) {
-                    const R *row = in + (size_t)(b0 + t) * N;
-                    if (t < nb)
-                        for (int k = k0; k < k1; k++) x[(size_t)k * TILE + t] = row[k];
-                    else
-                        for (int k = k0; k < k1; k++) x[(size_t)k * TILE + t] = 0;
-                }
-            }
-        }
+        VKD_SUF(rows_to_tile)(in + (size_t)b0 * N, N, nb, x);
         if (kind == 2) VKD_SUF(normalise)(x, N, nb);
         VKD_SUF(ry_layer)(x, NULL, n, wt->c1, wt->s1, 1);
     }
@@ -572,7 +561,7 @@ static void VKD_SUF(tile_forward)(int kind, const tables_t *tb, const VKD_SUF(we
             yi[(size_t)k * TILE + t] = src[t] * sp;
         }
     }
-    VKD_SUF(ry_layer_from)(pr, pi, yr, yi, n, 0, n, wt->c2, wt->s2, 1);
+    VKD_SUF(ry_layer_from)(pr, pi, yr, yi, n, wt->c2, wt->s2, 1);
 }
 
 /* One call's work, split over threads by tiles. save: NULL, or [tiles][3][N][TILE] states (x, psi Re,

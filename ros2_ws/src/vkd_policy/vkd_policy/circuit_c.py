@@ -37,6 +37,7 @@ _LIB: list = []  # [library or None], once per process
 # OpenMP workers spin as well, and kernel threads competing with them made steps slower. Measured,
 # training step at batch 256 with torch on one thread, one -> two kernel threads: angle 1.05 ->
 # 0.74-0.80 ms, amplitude 1.18-1.43 -> 0.75 ms (a thread created per call instead: no gain).
+# 0: torch.get_num_threads().
 THREADS = 1
 
 

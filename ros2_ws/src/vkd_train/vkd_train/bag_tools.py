@@ -11,6 +11,13 @@ import yaml
 from vkd_env.errors import VkdError
 
 
+def provenance(path: str | Path) -> dict:
+    """What a finished bag's metadata.yaml records of its making (``custom_data``: teacher and its
+    sha256, env id, seeds, versions...); {} if nothing."""
+    meta = yaml.safe_load((Path(path) / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    return meta.get("custom_data") or {}
+
+
 def describe(path: str | Path) -> dict:
     """Episodes, steps, returns, teacher, provenance and topics of a KD bag."""
     from vkd_train.dataset import _episodes, read_bag

@@ -114,14 +114,10 @@ def init_angle_bottleneck(head, features: torch.Tensor, target_std: float = 0.5)
 
 def resolve_teacher(data: ds.KDDataset, bags: list[str], teacher: str | None) -> Path:
     """The teacher the bags were recorded with (their provenance), checked by sha256."""
-    import yaml
-
+    from vkd_train.bag_tools import provenance as bag_provenance
     from vkd_train.record import file_sha256
 
-    provenance = []
-    for b in bags:
-        meta = yaml.safe_load((Path(b) / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
-        provenance.append(meta.get("custom_data") or {})
+    provenance = [bag_provenance(b) for b in bags]
     hashes = {p.get("teacher_sha256") for p in provenance}
     if len(hashes) != 1 or None in hashes:
         raise VkdError("the bags were recorded with different (or unnamed) teachers",

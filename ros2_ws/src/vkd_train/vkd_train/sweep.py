@@ -89,6 +89,7 @@ def _resolve(template: str, **kw) -> Path:
 def ensure_bags(cfg: dict) -> None:
     """Record the KD bag of every (env, teacher seed) that does not exist yet; refuse, before any
     run, a bag that another teacher recorded (e.g. after retraining the teachers)."""
+    from vkd_train.bag_tools import provenance
     from vkd_train.record import file_sha256
 
     for env in cfg["envs"]:
@@ -96,8 +97,7 @@ def ensure_bags(cfg: dict) -> None:
             bag = _resolve(cfg["bags"], env=env, teacher_seed=seed)
             teacher = _resolve(cfg["teachers"], env=env, teacher_seed=seed)
             if (bag / "metadata.yaml").is_file():
-                prov = bag / "vkd_provenance.json"
-                recorded = json.loads(prov.read_text()).get("teacher_sha256") if prov.is_file() else None
+                recorded = provenance(bag).get("teacher_sha256")
                 if recorded and teacher.is_file() and recorded != file_sha256(teacher):
                     raise VkdError(f"{bag} was recorded by another teacher than {teacher} (sha256 {recorded[:12]}...)",
                                    f"move {bag} away (the sweep then records it again with this teacher), "

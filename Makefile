@@ -28,7 +28,7 @@ $(PY):
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 
-$(DEPS_STAMP): requirements.txt | $(PY)
+$(DEPS_STAMP): requirements.txt $(PKG_META) | $(PY)
 	$(PY) -m pip install --quiet --progress-bar off -r requirements.txt
 	$(PY) -m pip install --quiet --no-deps --no-build-isolation $(foreach p,$(PKGS),-e $(WS)/src/$(p))
 	touch $@

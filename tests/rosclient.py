@@ -8,7 +8,7 @@ from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.node import Node
 from sensor_msgs.msg import Image, Joy
 
-from vkd_env.env_node import ACTION_QOS, ACTION_TOPIC, EPISODE_SUB_QOS, EPISODE_TOPIC, OBS_QOS, OBS_TOPIC, stamp_to_ns
+from vkd_env.topics import ACTION_QOS, ACTION_TOPIC, EPISODE_SUB_QOS, EPISODE_TOPIC, OBS_QOS, OBS_TOPIC, stamp_to_ns
 
 
 class Client:

@@ -16,9 +16,9 @@ import yaml
 
 from models import make_models
 from vkd_env.errors import VkdError
-from vkd_train import bag_format as bf
-from vkd_train import dataset
-from vkd_train.bag_writer import KDBagWriter
+from vkd_train.bags import schema as bf
+from vkd_train.bags import dataset
+from vkd_train.bags.writer import KDBagWriter
 
 BIN = Path(sys.executable).parent
 VKD, ROS2 = str(BIN / "vkd"), str(BIN / "ros2")
@@ -56,7 +56,7 @@ def test_recorded_bag_is_rosbag2_v9_mcap_with_provenance_and_teacher_returns(rec
     assert data.n_episodes == 4 and topics[bf.FEATURES]["message_count"] == len(data)
     # the recorded episodes are the teacher's own greedy episodes with seeds 3, 4, 5, 6
     from vkd_policy import load_policy
-    from vkd_train.evaluation import evaluate
+    from vkd_train.learn.evaluation import evaluate
 
     policy = load_policy(teacher)
     ref = evaluate(policy.act, "cartpole", episodes=4, seed=3)

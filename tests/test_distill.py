@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from models import make_models
-from vkd_train.distill import kd_loss
+from vkd_train.learn.distill import kd_loss
 
 VKD = str(Path(sys.executable).parent / "vkd")
 

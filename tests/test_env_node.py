@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from rosclient import Client
-from vkd_env.env_node import image_to_observation, stamp_to_ns
+from vkd_env.topics import image_to_observation, stamp_to_ns
 from vkd_env.envs import PixelEnv
 
 ROS2 = str(Path(sys.executable).parent / "ros2")

@@ -12,10 +12,10 @@ import pytest
 from sensor_msgs.msg import Image, JointState, Joy
 
 from models import make_models
-from vkd_env.env_node import ACTION_QOS, EPISODE_SUB_QOS, stamp_to_ns
+from vkd_env.topics import ACTION_QOS, EPISODE_SUB_QOS, stamp_to_ns
 from vkd_policy import load_policy
-from vkd_train.evaluation import evaluate
-from vkd_train.ros_eval import RosLoop
+from vkd_train.learn.evaluation import evaluate
+from vkd_train.launch.ros_eval import RosLoop
 
 ROS2 = str(Path(sys.executable).parent / "ros2")
 

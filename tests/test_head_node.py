@@ -14,7 +14,7 @@ from sensor_msgs.msg import Image, Joy
 
 from models import make_models
 from rosclient import Client
-from vkd_env.env_node import ACTION_QOS, OBS_QOS, observation_to_image, stamp_to_ns
+from vkd_env.topics import ACTION_QOS, OBS_QOS, observation_to_image, stamp_to_ns
 from vkd_policy import load_policy
 
 ROS2 = str(Path(sys.executable).parent / "ros2")

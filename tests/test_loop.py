@@ -5,8 +5,8 @@ import pytest
 
 from models import make_models
 from vkd_policy import load_policy
-from vkd_train.evaluation import evaluate
-from vkd_train.ros_eval import evaluate_over_ros
+from vkd_train.learn.evaluation import evaluate
+from vkd_train.launch.ros_eval import evaluate_over_ros
 
 
 @pytest.mark.slow

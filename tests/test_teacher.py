@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from vkd_train.teacher import Log, bootstrap
+from vkd_train.learn.teacher import Log, bootstrap
 
 ROOT = Path(__file__).resolve().parents[1]
 VKD = str(Path(sys.executable).parent / "vkd")
@@ -49,7 +49,7 @@ def test_a_state_teacher_trained_with_vecnormalize_labels_raw_states_as_its_poli
     from stable_baselines3.common.env_util import make_vec_env
     from stable_baselines3.common.vec_env import VecNormalize
 
-    from vkd_train.teacher import StateTeacher, state_logits
+    from vkd_train.learn.teacher import StateTeacher, state_logits
 
     venv = VecNormalize(make_vec_env("Acrobot-v1", n_envs=2, seed=0), norm_obs=True, norm_reward=True, clip_obs=2.0)
     model = PPO("MlpPolicy", venv, seed=0, device="cpu", n_steps=64, batch_size=64, n_epochs=1)

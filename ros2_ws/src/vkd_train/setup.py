@@ -20,8 +20,8 @@ setup(
     entry_points={
         "console_scripts": [
             "vkd = vkd_train.cli:main",
-            "recorder = vkd_train.recorder_node:main",
-            "player = vkd_train.player_node:main",
+            "recorder = vkd_train.nodes.recorder:main",
+            "player = vkd_train.nodes.player:main",
         ],
     },
 )

@@ -36,7 +36,7 @@ from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.node import Node
 from sensor_msgs.msg import Image, Joy
 
-from vkd_env.env_node import ACTION_QOS, ACTION_TOPIC, OBS_SUB_QOS, OBS_TOPIC, image_to_observation
+from vkd_env.topics import ACTION_QOS, ACTION_TOPIC, OBS_SUB_QOS, OBS_TOPIC, image_to_observation
 from vkd_env.envs import ENV_IDS
 from vkd_env.errors import VkdError
 from vkd_env.spin import publish_status, spin_until

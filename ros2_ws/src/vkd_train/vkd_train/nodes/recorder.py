@@ -27,11 +27,11 @@ from rclpy.node import Node
 from rclpy.serialization import serialize_message
 from sensor_msgs.msg import Image, JointState, Joy
 
-from vkd_env.env_node import (ACTION_QOS, ACTION_TOPIC, EPISODE_SUB_QOS, EPISODE_TOPIC, OBS_SUB_QOS, OBS_TOPIC,
+from vkd_env.topics import (ACTION_QOS, ACTION_TOPIC, EPISODE_SUB_QOS, EPISODE_TOPIC, OBS_SUB_QOS, OBS_TOPIC,
                               TRANSITION_TOPIC, image_to_observation, stamp_to_ns)
 from vkd_env.errors import VkdError
 from vkd_env.spin import ignore_stop_signals, init_with_stop_flag, spin_until
-from vkd_train import bag_format as bf
+from vkd_train.bags import schema as bf
 
 
 class RecorderNode(Node):
@@ -47,7 +47,7 @@ class RecorderNode(Node):
 
         torch.set_num_threads(1)
         from vkd_policy import load_policy
-        from vkd_train.bag_writer import KDBagWriter
+        from vkd_train.bags.writer import KDBagWriter
 
         teacher = self.get_parameter("teacher").value
         out = self.get_parameter("out").value

@@ -35,8 +35,8 @@ from vkd_env.envs import ENV_IDS
 from vkd_env.errors import VkdError
 from vkd_policy import circuit_c, count_parameters, make_head
 from vkd_policy.policy import Policy, load_policy, save_head
-from vkd_train import dataset as ds
-from vkd_train.evaluation import evaluate
+from vkd_train.bags import dataset as ds
+from vkd_train.learn.evaluation import evaluate
 
 QUANTUM = ("angle", "amplitude")
 DEFAULT_LR = {"classical": 1e-3, "quantum": 1e-2}  # linear layers / circuit rotation angles
@@ -114,8 +114,8 @@ def init_angle_bottleneck(head, features: torch.Tensor, target_std: float = 0.5)
 
 def resolve_teacher(data: ds.KDDataset, bags: list[str], teacher: str | None) -> Path:
     """The teacher the bags were recorded with (their provenance), checked by sha256."""
-    from vkd_train.bag_tools import provenance as bag_provenance
-    from vkd_train.record import file_sha256
+    from vkd_train.bags.provenance import read as bag_provenance
+    from vkd_train.bags.provenance import file_sha256
 
     provenance = [bag_provenance(b) for b in bags]
     hashes = {p.get("teacher_sha256") for p in provenance}

@@ -2,7 +2,7 @@
 
 :func:`evaluate_over_ros` starts both with ``ros2 run`` on a private DDS domain, collects the
 episode results the env publishes on ``/vkd/episode``, and stops both. With the same policy, env
-and seeds it gives the same episode returns as :func:`vkd_train.evaluation.evaluate` in-process
+and seeds it gives the same episode returns as :func:`vkd_train.learn.evaluation.evaluate` in-process
 (tested): episode k is seeded ``seed + k`` in both.
 """
 from __future__ import annotations
@@ -16,12 +16,7 @@ import time
 from pathlib import Path
 
 from vkd_env.errors import VkdError
-
-
-def _ros2() -> str:
-    from vkd_train.record import ros2_command
-
-    return ros2_command()
+from vkd_train.launch.processes import private_domain, ros2_command
 
 
 class RosLoop:
@@ -33,7 +28,7 @@ class RosLoop:
         from diagnostic_msgs.msg import DiagnosticArray
         from rclpy.node import Node
 
-        from vkd_env.env_node import EPISODE_SUB_QOS, EPISODE_TOPIC
+        from vkd_env.topics import EPISODE_SUB_QOS, EPISODE_TOPIC
 
         self.domain = domain if domain is not None else private_domain()
         # Each node's output goes to a file, never to an unread pipe (a full pipe would block the node).
@@ -44,8 +39,8 @@ class RosLoop:
                      "-p", f"backend:={backend}"]
         if head_checkpoint:
             head_args += ["-p", f"head_checkpoint:={head_checkpoint}"]
-        self.head_cmd = [_ros2(), "run", "vkd_policy", "head_node", "--ros-args", *head_args]
-        self.env_cmd = [_ros2(), "run", "vkd_env", "env_node", "--ros-args", "-p", f"env:={env}",
+        self.head_cmd = [ros2_command(), "run", "vkd_policy", "head_node", "--ros-args", *head_args]
+        self.env_cmd = [ros2_command(), "run", "vkd_env", "env_node", "--ros-args", "-p", f"env:={env}",
                         "-p", f"seed:={seed}", "-p", f"episodes:={episodes}"]
         self.context = rclpy.Context()
         rclpy.init(context=self.context, domain_id=self.domain)
@@ -152,18 +147,6 @@ class RosLoop:
         rclpy.shutdown(context=self.context)
         if not self.keep_logs:
             shutil.rmtree(self.log_dir, ignore_errors=True)
-
-
-def private_domain() -> int:
-    """A ROS_DOMAIN_ID for a private loop, in 51..100.
-
-    Inside 0..101, the range whose DDS ports stay below Linux's ephemeral ports; taken from the
-    process id, and never this shell's own ``ROS_DOMAIN_ID``, so a loop does not talk to the
-    user's other nodes.
-    """
-    own = os.environ.get("ROS_DOMAIN_ID", "0")
-    domain = 51 + os.getpid() % 50
-    return domain if str(domain) != own else 51 + (domain - 50) % 50
 
 
 def evaluate_over_ros(env: str, head: str, teacher, head_checkpoint=None, episodes: int = 5, seed: int = 0,

@@ -89,8 +89,8 @@ def _resolve(template: str, **kw) -> Path:
 def ensure_bags(cfg: dict) -> None:
     """Record the KD bag of every (env, teacher seed) that does not exist yet; refuse, before any
     run, a bag that another teacher recorded (e.g. after retraining the teachers)."""
-    from vkd_train.bag_tools import provenance
-    from vkd_train.record import file_sha256
+    from vkd_train.bags.provenance import read as provenance
+    from vkd_train.bags.provenance import file_sha256
 
     for env in cfg["envs"]:
         for seed in cfg["teacher_seeds"]:
@@ -116,7 +116,7 @@ def ensure_bags(cfg: dict) -> None:
 
 def run_one(run: Run, cfg: dict) -> dict:
     """One distillation (in a worker process); returns a small status record."""
-    from vkd_train.distill import distill
+    from vkd_train.learn.distill import distill
 
     out = run.out(_root(cfg))
     if (out / "result.json").is_file():

@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from vkd_env.errors import VkdError
+from vkd_train.bags.metadata import flat_provenance, rosbag2_metadata, write_metadata_yaml
 
 MAGIC = b"\x89MCAP0\r\n"
 OP_HEADER, OP_FOOTER, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK, OP_MINDEX = 0x01, 0x02, 0x03, 0x04, 0x05, 0x06, 0x07
@@ -190,8 +191,6 @@ def _summary(s: Scan, data_end_at: int) -> bytes:
 
 def repair(path: str | Path) -> dict:
     """Repair the bag directory ``path`` in place; returns what was kept."""
-    from vkd_train.bag_writer import flat_provenance, rosbag2_metadata, write_metadata_yaml
-
     path = Path(path)
     files = sorted(path.glob("*.mcap")) if path.is_dir() else []
     if not files:

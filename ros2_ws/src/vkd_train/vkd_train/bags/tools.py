@@ -11,16 +11,9 @@ import yaml
 from vkd_env.errors import VkdError
 
 
-def provenance(path: str | Path) -> dict:
-    """What a finished bag's metadata.yaml records of its making (``custom_data``: teacher and its
-    sha256, env id, seeds, versions...); {} if nothing."""
-    meta = yaml.safe_load((Path(path) / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
-    return meta.get("custom_data") or {}
-
-
 def describe(path: str | Path) -> dict:
     """Episodes, steps, returns, teacher, provenance and topics of a KD bag."""
-    from vkd_train.dataset import _episodes, read_bag
+    from vkd_train.bags.dataset import _episodes, read_bag
 
     path = Path(path)
     meta_file = path / "metadata.yaml"
@@ -60,7 +53,7 @@ def info(args: argparse.Namespace) -> int:
 
 
 def repair(args: argparse.Namespace) -> int:
-    from vkd_train.bag_repair import repair as do_repair
+    from vkd_train.bags.repair import repair as do_repair
 
     result = do_repair(args.path)
     if result["was_complete"]:
@@ -77,7 +70,7 @@ def play(args: argparse.Namespace) -> int:
     import os
     import subprocess
 
-    from vkd_train.record import ros2_command
+    from vkd_train.launch.processes import ros2_command
 
     if not (Path(args.path) / "metadata.yaml").is_file():
         raise VkdError(f"{args.path} is not a bag directory", "pass a bag written by vkd record")

@@ -62,7 +62,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--eval-seed", type=int, default=1_000_000, help="seed of the final 100-episode evaluation")
     p.add_argument("--threads", type=int, default=2, help="torch CPU threads")
     p.add_argument("--force", action="store_true", help="replace an existing --out")
-    p.set_defaults(func=_target("vkd_train.teacher:run"))
+    p.set_defaults(func=_target("vkd_train.learn.teacher:run"))
 
     p = sub.add_parser("evaluate", help="evaluate a policy checkpoint in the pixel env (vectorised, greedy)")
     p.add_argument("--policy", required=True, help="a teacher or head checkpoint (a head is composed with its teacher)")
@@ -70,7 +70,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=int, default=100, help="episodes; episode k is seeded SEED + k (default 100)")
     _seed(p)
     _json(p)
-    p.set_defaults(func=_target("vkd_train.evaluation:run"))
+    p.set_defaults(func=_target("vkd_train.learn.evaluation:run"))
 
     p = sub.add_parser("record", help="record teacher rollouts over ROS 2 into an MCAP bag")
     p.add_argument("--teacher", required=True, help="teacher checkpoint that acts and labels every step")
@@ -82,7 +82,7 @@ def build_parser() -> argparse.ArgumentParser:
     _seed(p)
     p.add_argument("--domain-id", type=int, default=None,
                    help="ROS_DOMAIN_ID for the recording's nodes (default: a private one derived from the pid)")
-    p.set_defaults(func=_target("vkd_train.record:run"))
+    p.set_defaults(func=_target("vkd_train.launch.record:run"))
 
     p = sub.add_parser("bag", help="inspect, replay or repair recorded bags")
     bag = p.add_subparsers(dest="bag_command", metavar="BAG_COMMAND", required=True)
@@ -97,14 +97,14 @@ def build_parser() -> argparse.ArgumentParser:
             q.add_argument("--mode", choices=("lockstep", "rate"), default="lockstep",
                            help="lockstep: next observation once the previous is answered; rate: at --rate Hz")
             q.add_argument("--rate", type=float, default=50.0, help="observations per second in rate mode")
-        q.set_defaults(func=_target(f"vkd_train.bag_tools:{name}"))
+        q.set_defaults(func=_target(f"vkd_train.bags.tools:{name}"))
 
     p = sub.add_parser("agreement", help="action agreement and KL of a student against a recorded teacher")
     p.add_argument("--bag", required=True, help="KD bag directory recorded by the teacher")
     p.add_argument("--policy", required=True, help="a head (composed with its teacher) or a teacher checkpoint")
     p.add_argument("--teacher", default=None, help="teacher checkpoint for a head (default: the one the head names)")
     _json(p)
-    p.set_defaults(func=_target("vkd_train.agreement:run"))
+    p.set_defaults(func=_target("vkd_train.learn.agreement:run"))
 
     p = sub.add_parser("distill", help="distil a head offline from KD bags and evaluate it",
                        description="Train a head on a KD dataset with L = T^2 KL(softmax(zT/T) || softmax(zS/T)), "
@@ -130,7 +130,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "torch's, and for a VQC head on the fused C kernels the kernels' during training")
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--force", action="store_true", help="replace an existing result in --out")
-    p.set_defaults(func=_target("vkd_train.distill:run"))
+    p.set_defaults(func=_target("vkd_train.learn.distill:run"))
 
     p = sub.add_parser("sweep", help="run a grid of distillations (resumable)",
                        description="Run every run of a grid (envs x teacher seeds x heads x budgets x replicas) "
@@ -143,12 +143,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ray-address", default=None, help="Ray cluster address (default: RAY_ADDRESS or a local Ray)")
     p.add_argument("--envs", nargs="+", choices=ENVS, default=None, help="only these envs of the grid")
     p.add_argument("--teacher-seeds", nargs="+", type=int, default=None, help="only these teacher seeds of the grid")
-    p.set_defaults(func=_target("vkd_train.sweep:run"))
+    p.set_defaults(func=_target("vkd_train.learn.sweep:run"))
 
     p = sub.add_parser("report", help="tables (Markdown, CSV) and figures from a results folder")
     p.add_argument("results_dir", help="a sweep's results folder (runs/<name>), or any folder of result.json files")
     p.add_argument("--out", required=True, help="directory for report.md, tables (.md, .csv) and figures (.png)")
-    p.set_defaults(func=_target("vkd_train.report:run"))
+    p.set_defaults(func=_target("vkd_train.learn.report:run"))
 
     p = sub.add_parser("bench", help="side-by-side speed benchmarks, with ratios")
     bench = p.add_subparsers(dest="bench_command", metavar="BENCH", required=True)
@@ -156,18 +156,18 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--frames", type=int, default=2000, help="frames per renderer and env")
     _seed(q)
     _json(q)
-    q.set_defaults(func=_target("vkd_train.bench_render:run"))
+    q.set_defaults(func=_target("vkd_train.bench.render:run"))
     q = bench.add_parser("heads", help="each head and backend: training step and inference latency")
     q.add_argument("--quick", action="store_true", help="tiny PennyLane batches (a smoke run, not a measurement)")
     _seed(q)
     _json(q)
-    q.set_defaults(func=_target("vkd_train.bench_heads:run"))
+    q.set_defaults(func=_target("vkd_train.bench.heads:run"))
     q = bench.add_parser("dataset", help="bag reading: fast CDR path vs rosbags AnyReader")
     q.add_argument("--steps", type=int, default=50_000, help="steps of the synthetic bag (default 50000)")
     q.add_argument("--bag", default=None, help="measure on this bag instead of a synthetic one")
     _seed(q)
     _json(q)
-    q.set_defaults(func=_target("vkd_train.bench_dataset:run"))
+    q.set_defaults(func=_target("vkd_train.bench.dataset:run"))
     q = bench.add_parser("loop", help="lockstep steps/s and latency over ROS vs in-process")
     q.add_argument("--env", choices=ENVS, default="cartpole", help="pixel environment (default cartpole)")
     q.add_argument("--steps", type=int, default=2000, help="steps measured per head over ROS")
@@ -175,7 +175,7 @@ def build_parser() -> argparse.ArgumentParser:
                    choices=["teacher", *HEADS], help="heads to measure (default: all)")
     _seed(q)
     _json(q)
-    q.set_defaults(func=_target("vkd_train.bench_loop:run"))
+    q.set_defaults(func=_target("vkd_train.bench.loop:run"))
 
     p = sub.add_parser("demo", help="the whole pipeline at small scale (what `make demo` runs)")
     _seed(p)
@@ -185,7 +185,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--epochs", type=int, default=10, help="distillation epochs per head")
     p.add_argument("--deploy-episodes", type=int, default=5, help="episodes per deployed policy over ROS 2")
     p.add_argument("--out", default=None, help="output folder (default runs/demo/<timestamp>)")
-    p.set_defaults(func=_target("vkd_train.demo:run"))
+    p.set_defaults(func=_target("vkd_train.cli.demo:run"))
     return parser
 
 

@@ -16,7 +16,7 @@ from vkd_env.errors import VkdError
 
 
 def agreement(bag, policy, batch: int = 256) -> dict:
-    from vkd_train.dataset import read_bag, read_observations
+    from vkd_train.bags.dataset import read_bag, read_observations
 
     stamps, frames = read_observations(bag)
     arrays = read_bag(bag)

@@ -45,7 +45,7 @@ def in_process(policy, env: str, steps: int, seed: int) -> dict:
 
 
 def over_ros(env: str, head: str, teacher: Path, ckpt: Path | None, steps: int, seed: int) -> dict:
-    from vkd_train.ros_eval import RosLoop
+    from vkd_train.launch.ros_eval import RosLoop
 
     loop = RosLoop(env, head, teacher, ckpt, seed=seed, episodes=0)
     try:

@@ -46,8 +46,8 @@ def plot(rows: list[dict], path: Path, env: str) -> None:
 def run(args: argparse.Namespace) -> int:
     from vkd_policy import count_parameters, make_head
     from vkd_policy.paths import default_teacher_path
-    from vkd_train.distill import distill
-    from vkd_train.ros_eval import evaluate_over_ros
+    from vkd_train.learn.distill import distill
+    from vkd_train.launch.ros_eval import evaluate_over_ros
 
     env = args.env
     teacher = Path(args.teacher) if args.teacher else default_teacher_path(env, 0)

@@ -40,7 +40,7 @@ from vkd_env.vector import PixelBatch
 from vkd_policy.encoder import NatureCNN, state_sha256
 from vkd_policy.heads import TeacherHead
 from vkd_policy.policy import save_teacher
-from vkd_train.evaluation import evaluate
+from vkd_train.learn.evaluation import evaluate
 
 PREPROCESS = "invert_diff"  # see vkd_policy.encoder
 STATE_IDS = {"cartpole": "CartPole-v1", "acrobot": "Acrobot-v1"}

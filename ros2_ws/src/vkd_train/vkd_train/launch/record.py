@@ -9,69 +9,19 @@ step.
 from __future__ import annotations
 
 import argparse
-import hashlib
 import os
 import re
-import shutil
 import signal
 import subprocess
 import sys
 import tempfile
 import threading
-import time
-from importlib import metadata as importlib_metadata
 from pathlib import Path
 
 from vkd_env.envs import ENV_IDS
 from vkd_env.errors import VkdError
-
-PACKAGES = ("torch", "gymnasium", "pennylane", "pennylane_lightning", "rosbags", "mcap", "numpy", "opencv-python-headless",
-            "stable_baselines3", "ros-jazzy-rclpy")
-
-
-def file_sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
-def git_commit() -> str:
-    from vkd_policy.paths import repo_root
-
-    try:
-        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=repo_root(), capture_output=True, text=True,
-                                timeout=10).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=repo_root(),
-                               capture_output=True, text=True, timeout=10).stdout.strip()
-        return (commit or "unknown") + ("+dirty" if dirty else "")
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
-
-
-def package_versions() -> dict[str, str]:
-    out = {}
-    for name in PACKAGES:
-        try:
-            out[name] = importlib_metadata.version(name)
-        except importlib_metadata.PackageNotFoundError:
-            pass
-    return out
-
-
-def provenance(teacher: Path, env: str, seed: int, episodes: int, renderer: str = "fast") -> dict:
-    from vkd_policy.checkpoint import VERSION
-
-    return {"teacher": str(teacher), "teacher_sha256": file_sha256(teacher), "env_id": ENV_IDS[env],
-            "renderer": renderer, "seed": seed, "episode_seeds": f"{seed}..{seed + episodes - 1}" if episodes > 0 else f"{seed} + k for episode k",
-            "episodes": episodes, "vkd_version": VERSION, "git_commit": git_commit(),
-            "packages": package_versions(), "command": " ".join(sys.argv), "python": sys.version.split()[0],
-            "created_unix": int(time.time())}
-
-
-def ros2_command() -> str:
-    return shutil.which("ros2") or os.path.join(os.path.dirname(sys.executable), "ros2")
+from vkd_train.bags.provenance import build as provenance
+from vkd_train.launch.processes import private_domain, ros2_command
 
 
 def run(args: argparse.Namespace) -> int:
@@ -96,8 +46,6 @@ def run(args: argparse.Namespace) -> int:
     elif args.episodes < 1:
         raise VkdError("--episodes must be at least 1")
     if args.domain_id is None:
-        from vkd_train.ros_eval import private_domain
-
         domain = private_domain()
     else:
         domain = args.domain_id

@@ -19,7 +19,7 @@ from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.node import Node
 from sensor_msgs.msg import Joy
 
-from vkd_env.env_node import ACTION_QOS, ACTION_TOPIC, OBS_QOS, OBS_TOPIC, observation_to_image, stamp_to_ns
+from vkd_env.topics import ACTION_QOS, ACTION_TOPIC, OBS_QOS, OBS_TOPIC, observation_to_image, stamp_to_ns
 from vkd_env.spin import spin_until
 
 
@@ -30,7 +30,7 @@ class PlayerNode(Node):
         self.declare_parameter("bag", "", ro)
         self.declare_parameter("mode", "lockstep", ro)
         self.declare_parameter("rate_hz", 50.0, ro)
-        from vkd_train.dataset import read_bag, read_observations
+        from vkd_train.bags.dataset import read_bag, read_observations
 
         path = self.get_parameter("bag").value
         self.stamps, self.frames = read_observations(path)

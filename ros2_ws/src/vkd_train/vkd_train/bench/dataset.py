@@ -10,9 +10,9 @@ from pathlib import Path
 
 import numpy as np
 
-from vkd_train import bag_format as bf
-from vkd_train import dataset
-from vkd_train.bag_writer import KDBagWriter
+from vkd_train.bags import schema as bf
+from vkd_train.bags import dataset
+from vkd_train.bags.writer import KDBagWriter
 
 TARGET = 50_000
 
@@ -20,7 +20,7 @@ TARGET = 50_000
 def synthetic_bag(path: Path, steps: int, seed: int) -> Path:
     """A bag shaped like a recorded one (images included), so the reader does the real work."""
     rng = np.random.default_rng(seed)
-    from vkd_env.env_node import observation_to_image
+    from vkd_env.topics import observation_to_image
     from rclpy.serialization import serialize_message
 
     obs = np.full((4, 84, 84), 255, np.uint8)

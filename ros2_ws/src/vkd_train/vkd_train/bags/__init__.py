@@ -1,0 +1,1 @@
+"""KD bags: rosbag2 directories with one MCAP file (schema, writer, repair, provenance, reader)."""

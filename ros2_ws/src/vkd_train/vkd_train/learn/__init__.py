@@ -1,0 +1,1 @@
+"""Learning: teachers, offline distillation, evaluation, agreement, sweeps and reports."""

@@ -89,8 +89,8 @@ def _resolve(template: str, **kw) -> Path:
 def ensure_bags(cfg: dict) -> None:
     """Record the KD bag of every (env, teacher seed) that does not exist yet; refuse, before any
     run, a bag that another teacher recorded (e.g. after retraining the teachers)."""
-    from vkd_train.bags.provenance import read as provenance
     from vkd_train.bags.provenance import file_sha256
+    from vkd_train.bags.provenance import read as provenance
 
     for env in cfg["envs"]:
         for seed in cfg["teacher_seeds"]:

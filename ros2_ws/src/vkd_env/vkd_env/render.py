@@ -496,18 +496,22 @@ SCENES = {"cartpole": CartPoleScene, "acrobot": AcrobotScene}
 
 
 class _CScene:
-    """A whole scene drawn in C, many states per call; same rules as the numpy scenes."""
+    """A whole scene drawn in C, many states per call; same rules as the numpy scenes. ``raster`` is
+    :class:`vkd_env.raster.Raster`, which checks every argument before the C call."""
 
-    def __init__(self, scene, lib):
-        self.scene, self.lib = scene, lib
+    # CartPole positions beyond this are far off-screen (the scene is 4.8 m wide): clamped to it, the
+    # frame is the same (the empty track) and the kernel's pixel coordinates stay small
+    OFF_SCREEN_X = 1e3
+
+    def __init__(self, scene, raster):
+        self.scene, self.raster = scene, raster
         r = scene.resizer
-        # the C canvas works in pygame coordinates (before the flip): keep every array alive
-        self.bg = np.ascontiguousarray(r.background[::-1])
-        self.tables = (r.cj, r.cw, np.ascontiguousarray(r.ri), np.ascontiguousarray(r.rw),
-                       np.ascontiguousarray(r.bg_float))
-        self.ptr = lib.vkd_canvas_new(r.w, r.h, self.bg, *self.tables, float(r.norm))
+        # the C canvas works in pygame coordinates (before the flip)
+        self.canvas = raster.canvas(r.w, r.h, np.ascontiguousarray(r.background[::-1]), r.cj, r.cw,
+                                    np.ascontiguousarray(r.ri), np.ascontiguousarray(r.rw),
+                                    np.ascontiguousarray(r.bg_float), float(r.norm))
         sprite = scene.axle if isinstance(scene, CartPoleScene) else scene.joint
-        self.sprite = np.ascontiguousarray(sprite.alpha)
+        self.sprite = np.ascontiguousarray(sprite.alpha, dtype=np.float64)
         self.radius = sprite.radius
 
     def frames(self, states: np.ndarray) -> np.ndarray:
@@ -515,17 +519,17 @@ class _CScene:
         out = np.empty((len(states), FRAME, FRAME), dtype=np.uint8)
         sc = self.scene
         if isinstance(sc, CartPoleScene):
-            self.lib.vkd_cartpole(self.ptr, states, len(states), states.shape[1], self.sprite, self.radius,
-                                  sc.CART, sc.POLE, sc.AXLE, out)
+            if states.ndim == 2 and states.shape[1] >= 1 and len(states):
+                x = states[:, 0]
+                if np.abs(x).max() > self.OFF_SCREEN_X:  # (NaN: left for the check to refuse)
+                    states = states.copy()
+                    np.clip(x, -self.OFF_SCREEN_X, self.OFF_SCREEN_X, out=states[:, 0])
+            self.raster.cartpole(self.canvas, states, self.sprite, self.radius, sc.CART, sc.POLE, sc.AXLE, out)
         else:
-            self.lib.vkd_acrobot(self.ptr, states, len(states), states.shape[1], self.sprite, self.radius,
-                                 sc.LINK, sc.JOINT, out)
+            self.raster.acrobot(self.canvas, states, self.sprite, self.radius, sc.LINK, sc.JOINT, out)
         return out
 
-    def __del__(self):
-        if getattr(self, "ptr", None):
-            self.lib.vkd_canvas_free(self.ptr)
-            self.ptr = None
+
 BASE_IDS = {"cartpole": "CartPole-v1", "acrobot": "Acrobot-v1"}
 
 
@@ -548,7 +552,8 @@ class FastRenderer:
 
     def frames(self, states) -> np.ndarray:
         """Frames for a batch of states [B, D] -> uint8 [B, 84, 84], in one C call."""
-        states = np.asarray(states, dtype=np.float64).reshape(len(states), -1)
+        states = np.asarray(states, dtype=np.float64)
+        states = states.reshape(len(states), int(np.prod(states.shape[1:])))  # (also for no states)
         if self._c is not None:
             return self._c.frames(states)
         out = np.empty((len(states), FRAME, FRAME), dtype=np.uint8)

@@ -26,6 +26,7 @@
  */
 #ifndef VKD_REAL
 
+#include <limits.h>
 #include <math.h>
 #if defined(__AVX512F__)
 #include <immintrin.h>
@@ -65,19 +66,22 @@ static void make_tables(tables_t *tb, int n) {
 }
 
 /* the tables for n qubits, made once (calls may come from several threads: ctypes drops the GIL) */
+static pthread_mutex_t tables_lock = PTHREAD_MUTEX_INITIALIZER;
 static const tables_t *get_tables(int n) {
     static tables_t tables[MAX_QUBITS + 1];
-    static pthread_mutex_t lock = PTHREAD_MUTEX_INITIALIZER;
-    pthread_mutex_lock(&lock);
+    pthread_mutex_lock(&tables_lock);
     if (tables[n].n != n) make_tables(&tables[n], n);
-    pthread_mutex_unlock(&lock);
+    pthread_mutex_unlock(&tables_lock);
     return &tables[n];
 }
 
 /* Worker threads, kept between calls: a thread created per call cost 10-130 us here (more when the
  * other core had gone idle), twice per training step. A worker spins for SPIN_NS after its task
  * (a training loop calls again within a millisecond), then sleeps on a condition variable. One
- * call at a time uses the pool (``dispatch``); a forked child starts with none (pid check). */
+ * call at a time uses the pool (``dispatch``). Fork safety (pthread_atfork, below): a fork waits
+ * until no call is inside the pool or the tables' lock (the forking thread takes every lock first),
+ * so a child never inherits a lock held by a thread it does not have; the child starts with no
+ * workers and fresh locks, and makes its own workers on its first call. */
 #define SPIN_NS 300000L
 
 typedef void *(*task_fn)(void *);
@@ -156,6 +160,35 @@ static void dispatch(int count, task_fn fn, void *args, size_t stride) {
     for (int j = remote + 1; j < count; j++) fn((char *)args + stride * j); /* no worker for these */
     while (atomic_load(&pool.pending) > 0) sched_yield();
     pthread_mutex_unlock(&pool.dispatch);
+}
+
+/* pthread_atfork handlers, registered when the library is loaded. Lock order: tables, dispatch,
+ * lock (dispatch never takes the tables' lock and workers take only pool.lock, so no cycle). */
+static void fork_prepare(void) {
+    pthread_mutex_lock(&tables_lock);
+    pthread_mutex_lock(&pool.dispatch);
+    pthread_mutex_lock(&pool.lock);
+}
+
+static void fork_parent(void) {
+    pthread_mutex_unlock(&pool.lock);
+    pthread_mutex_unlock(&pool.dispatch);
+    pthread_mutex_unlock(&tables_lock);
+}
+
+static void fork_child(void) { /* one thread now, the one that forked and holds every lock */
+    pool.pid = getpid();
+    pool.workers = 0; /* the parent's workers do not exist here */
+    atomic_store(&pool.pending, 0);
+    pthread_mutex_unlock(&pool.lock);
+    pthread_mutex_init(&pool.lock, NULL);
+    pthread_cond_init(&pool.wake, NULL); /* waiters were workers of the parent */
+    pthread_mutex_unlock(&pool.dispatch);
+    pthread_mutex_unlock(&tables_lock);
+}
+
+__attribute__((constructor)) static void register_fork_handlers(void) {
+    pthread_atfork(fork_prepare, fork_parent, fork_child);
 }
 
 #define VKD_REAL float
@@ -702,6 +735,8 @@ static int VKD_SUF(run)(VKD_SUF(job_t) *jobs, const VKD_SUF(job_t) *base, int th
 /* out: <Z> [B, n]. save: NULL, or room for the states the backward pass reuses (see job_t). */
 int VKD_SUF(vkd_circuit_forward)(int kind, int n, int B, const R *in, const R *w, R *out, R *save, int threads) {
     if (n < 1 || n > MAX_QUBITS) return -2;
+    /* a last guard: circuit_c.py checks shapes, dtypes and sizes before every call */
+    if (kind < 0 || kind > 2 || B < 0 || B > INT_MAX - TILE || !w || (B > 0 && (!in || !out))) return -3;
     const tables_t *tb = get_tables(n);
     VKD_SUF(weights_t) wt;
     if (VKD_SUF(prepare)(&wt, tb, w)) { VKD_SUF(release)(&wt); return -1; }
@@ -721,6 +756,7 @@ int VKD_SUF(vkd_circuit_forward)(int kind, int n, int B, const R *in, const R *w
 int VKD_SUF(vkd_circuit_backward)(int kind, int n, int B, const R *in, const R *w, const R *g, double *grad_w,
                                   R *grad_in, const R *saved, int threads) {
     if (n < 1 || n > MAX_QUBITS) return -2;
+    if (kind < 0 || kind > 2 || B < 0 || B > INT_MAX - TILE || !w || !grad_w || (B > 0 && (!in || !g))) return -3;
     const tables_t *tb = get_tables(n);
     VKD_SUF(weights_t) wt;
     if (VKD_SUF(prepare)(&wt, tb, w)) { VKD_SUF(release)(&wt); return -1; }

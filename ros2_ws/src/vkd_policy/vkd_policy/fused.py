@@ -159,7 +159,7 @@ def _embed_angles(angles: torch.Tensor, first_ry: torch.Tensor) -> torch.Tensor:
     half = (angles + first_ry) / 2
     v = torch.stack([torch.cos(half), torch.sin(half)], dim=-1)
     h = n // 2
-    return (_product(v[:, :h])[:, :, None] * _product(v[:, h:])[:, None, :]).reshape(B, -1)
+    return (_product(v[:, :h])[:, :, None] * _product(v[:, h:])[:, None, :]).reshape(B, 2 ** n)  # (B may be 0)
 
 
 def angle_circuit_torch(angles: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
@@ -177,14 +177,18 @@ def amplitude_circuit_torch(state: torch.Tensor, weights: torch.Tensor) -> torch
 
 
 def angle_circuit(angles: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
-    """<Z_q> of the angle circuit: the C kernels (:mod:`vkd_policy.circuit_c`) for CPU float32/64, else torch."""
+    """<Z_q> of the angle circuit: the C kernels (:mod:`vkd_policy.circuit_c`) for CPU float32/64, else torch.
+    angles [B, n], weights [2, n, 2] of the same dtype and device (else a ValueError saying what differs)."""
+    circuit_c.check_arguments("angle", angles, weights)
     if circuit_c.usable(angles, weights):
         return circuit_c.circuit("angle", angles, weights)
     return angle_circuit_torch(angles, weights)
 
 
 def amplitude_circuit(state: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
-    """<Z_q> of the amplitude circuit: the C kernels for CPU float32/64, else torch."""
+    """<Z_q> of the amplitude circuit: the C kernels for CPU float32/64, else torch. state [B, 2^n],
+    weights [2, n, 2] of the same dtype and device (else a ValueError saying what differs)."""
+    circuit_c.check_arguments("amplitude", state, weights)
     if circuit_c.usable(state, weights):
         return circuit_c.circuit("amplitude", state, weights)
     return amplitude_circuit_torch(state, weights)

@@ -107,7 +107,9 @@ class KDBagWriter:
 
     def abandon(self) -> None:
         """After a write error: cut the file back to the last complete block and close it properly
-        (in place, so it needs almost no free space). Raises if even that fails."""
+        (in place, so it needs almost no free space: ``repair(in_place=True)`` only truncates after
+        the last record it proved sound, and copies instead if anything before it is damaged).
+        Raises if even that fails."""
         from vkd_train.bags.repair import repair
 
         try:
@@ -116,4 +118,4 @@ class KDBagWriter:
             pass
         self.closed = True
         os.truncate(self.path / bag_file_name(self.path), self.good_offset)
-        repair(self.path)
+        repair(self.path, in_place=True)

@@ -38,37 +38,37 @@ from collections import deque
 import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy.duration import Duration
 from rclpy.node import Node
 from sensor_msgs.msg import Image, JointState, Joy
 from std_srvs.srv import Trigger
 
 from vkd_env.envs import ENV_IDS, MAX_STEPS, PixelEnv
-from vkd_env.spin import publish_status, spin_until
+from vkd_env.errors import VkdError
+from vkd_env.spin import declare_checked, one_line, publish_status, spin_until
 from vkd_env.topics import (ACTION_QOS, ACTION_TOPIC, EPISODE_QOS, EPISODE_TOPIC, OBS_QOS, OBS_TOPIC, RESET_SERVICE,
                             TRANSITION_FIELDS, TRANSITION_TOPIC, ns_to_stamp, observation_to_image, stamp_to_ns)
+
+CHOICES = {"env": tuple(ENV_IDS), "mode": ("lockstep", "realtime"), "renderer": ("fast", "gymnasium")}
+# (name, default, description, limits): every parameter typed and bounded; read-only (fixed at start)
+PARAMETERS = (
+    ("env", "cartpole", "environment", dict(choices=CHOICES["env"])),
+    ("seed", 0, "seed of episode 0; episode k resets with seed + k", dict(low=0, high=2**31 - 1)),
+    ("episodes", 0, "episodes to run, then exit (0 = forever)", dict(low=0, high=10**9)),
+    ("mode", "lockstep", "lockstep: step on each answering action; realtime: step at rate_hz", dict(choices=CHOICES["mode"])),
+    ("rate_hz", 50.0, "step rate in realtime mode (Hz)", dict(low=0.1, high=10000.0)),
+    ("renderer", "fast", "pixel renderer", dict(choices=CHOICES["renderer"])),
+    ("resend_s", 1.0, "lockstep: publish the pending observation again after this long without its action "
+                      "(a policy that lost it answers then); a wait this long is reported as a pause (s, > 0)",
+     dict(low=0.01, high=3600.0)),
+)
+
 
 class EnvNode(Node):
     def __init__(self) -> None:
         super().__init__("env_node")
-        ro = dict(read_only=True)
-        self.declare_parameter("env", "cartpole", ParameterDescriptor(
-            description=f"environment: {'|'.join(ENV_IDS)}", **ro))
-        self.declare_parameter("seed", 0, ParameterDescriptor(
-            description="seed of episode 0; episode k resets with seed + k", **ro))
-        self.declare_parameter("episodes", 0, ParameterDescriptor(
-            description="episodes to run, then exit (0 = forever)", integer_range=[IntegerRange(from_value=0, to_value=10**9, step=1)], **ro))
-        self.declare_parameter("mode", "lockstep", ParameterDescriptor(description="lockstep|realtime", **ro))
-        self.declare_parameter("rate_hz", 50.0, ParameterDescriptor(
-            description="step rate in realtime mode", floating_point_range=[FloatingPointRange(from_value=0.1, to_value=10000.0)], **ro))
-        self.declare_parameter("renderer", "fast", ParameterDescriptor(description="fast|gymnasium", **ro))
-        self.declare_parameter("resend_s", 1.0, ParameterDescriptor(
-            description="lockstep: publish the pending observation again after this long without its action "
-                        "(a policy that lost it answers then); a wait this long is reported as a pause", **ro))
-        p = {n: self.get_parameter(n).value for n in ("env", "seed", "episodes", "mode", "rate_hz", "renderer")}
-        if p["env"] not in ENV_IDS or p["mode"] not in ("lockstep", "realtime") or p["renderer"] not in ("fast", "gymnasium"):
-            raise SystemExit(f"env_node: bad parameters {p}: env cartpole|acrobot, mode lockstep|realtime, renderer fast|gymnasium")
+        p = {name: declare_checked(self, name, default, description, read_only=True, **limits)
+             for name, default, description, limits in PARAMETERS}
         self.env_name, self.seed, self.episodes, self.mode = p["env"], int(p["seed"]), int(p["episodes"]), p["mode"]
         self.env = PixelEnv(self.env_name, renderer=p["renderer"])
         self.n_actions = int(self.env.action_space.n)
@@ -82,7 +82,7 @@ class EnvNode(Node):
 
         self.counts = {"steps": 0, "episodes": 0, "stale": 0, "duplicate": 0, "out_of_range": 0, "malformed": 0,
                        "missed_deadlines": 0, "resent": 0, "pauses": 0}
-        self.resend_s = float(self.get_parameter("resend_s").value)
+        self.resend_s = float(p["resend_s"])
         self.longest_pause_s = 0.0
         self.waits_ms: deque[float] = deque(maxlen=2000)
         self._applied = None  # stamp of the last step applied (a second answer to it is a duplicate)
@@ -255,8 +255,8 @@ def main(args: list[str] | None = None) -> int:
     rclpy.init(args=args)
     try:
         node = EnvNode()
-    except SystemExit as error:
-        print(error, file=sys.stderr)
+    except VkdError as error:  # a bad parameter: one line naming it, no traceback
+        print(f"env_node: error: {one_line(error)}", file=sys.stderr)
         rclpy.try_shutdown()
         return 2
     try:

@@ -94,3 +94,109 @@ def publish_status(node, publisher, name: str, level: bytes, message: str, value
     msg = DiagnosticArray(status=[status])
     msg.header.stamp = node.get_clock().now().to_msg()
     publisher.publish(msg)
+
+
+# ------------------------------------------------------------------------- parameters
+def _num(x) -> str:
+    return str(int(x)) if float(x).is_integer() else f"{x:g}"
+
+
+def _kind(default) -> str:
+    return {bool: "bool", int: "integer", float: "number", str: "string"}[type(default)]
+
+
+def param_problem(name: str, value, default, choices=None, low=None, high=None) -> str | None:
+    """Why ``value`` is not a valid value of parameter ``name`` (None if it is)."""
+    import math
+
+    kind = _kind(default)
+    if kind == "number" and isinstance(value, int) and not isinstance(value, bool):
+        value = float(value)
+    if type(value) is not type(default):
+        article = "an" if kind == "integer" else "a"
+        return f"parameter {name}={value!r} has type {type(value).__name__}, expected {article} {kind}"
+    if choices is not None and value not in choices:
+        return f"parameter {name}={value!r} is not one of {', '.join(map(str, choices))}"
+    if kind == "number" and not math.isfinite(value):
+        return f"parameter {name}={value!r} must be a finite number"
+    if (low is not None and value < low) or (high is not None and value > high):
+        return f"parameter {name}={value!r} is out of range [{_num(low)}, {_num(high)}]"
+    return None
+
+
+def declare_checked(node, name: str, default, description: str, *, choices=None, low=None, high=None,
+                    read_only: bool = False):
+    """Declare a parameter with its type, description and range (ROS convention), and return its value.
+
+    An integer given for a number parameter (``-p resend_s:=2``) is taken as that number. Any other
+    bad value raises :class:`VkdError` naming the parameter, the value and what it accepts, so a
+    node's ``main`` can print one line and exit with code 2 (never a traceback).
+    """
+    from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType
+    from rclpy.exceptions import ParameterException
+    from rclpy.parameter import Parameter
+
+    from vkd_env.errors import VkdError
+
+    kind = _kind(default)
+    types = {"bool": ParameterType.PARAMETER_BOOL, "integer": ParameterType.PARAMETER_INTEGER,
+             "number": ParameterType.PARAMETER_DOUBLE, "string": ParameterType.PARAMETER_STRING}
+    constraints = ""
+    extra = {}
+    if choices is not None:
+        constraints = f"one of {'|'.join(map(str, choices))}"
+    elif kind == "integer" and low is not None:
+        extra["integer_range"] = [IntegerRange(from_value=int(low), to_value=int(high), step=1)]
+        constraints = f"an integer in [{int(low)}, {int(high)}]"
+    elif kind == "number" and low is not None:
+        extra["floating_point_range"] = [FloatingPointRange(from_value=float(low), to_value=float(high), step=0.0)]
+        constraints = f"a finite number in [{_num(low)}, {_num(high)}]"
+    descriptor = ParameterDescriptor(name=name, type=types[kind], description=description,
+                                     additional_constraints=constraints, read_only=read_only, **extra)
+    overrides = getattr(node, "_parameter_overrides", {})
+    given = overrides.get(name)
+    if kind == "number" and given is not None and given.type_ == Parameter.Type.INTEGER:
+        overrides[name] = Parameter(name, Parameter.Type.DOUBLE, float(given.value))
+        given = overrides[name]
+    fix = f"pass -p {name}:=VALUE, {constraints or ('an ' if kind == 'integer' else 'a ') + kind} (default {default!r})"
+    if given is not None:
+        problem = param_problem(name, given.value, default, choices, low, high)
+        if problem:
+            raise VkdError(problem, fix)
+    try:
+        value = node.declare_parameter(name, default, descriptor).value
+    except ParameterException as error:
+        raise VkdError(f"parameter {name}: {str(error).splitlines()[0]}", fix) from None
+    problem = param_problem(name, value, default, choices, low, high)
+    if problem:
+        raise VkdError(problem, fix)
+    return value
+
+
+def one_line(error) -> str:
+    """A VkdError (or any exception) as one line: problem, then the fix."""
+    problem = getattr(error, "problem", None) or str(error)
+    fix = getattr(error, "fix", None)
+    text = f"{problem}; fix: {fix}" if fix else problem
+    return " ".join(str(text).split())
+
+
+def try_publish(node, publisher, msg, counts: dict, key: str = "publish_failed") -> bool:
+    """Publish ``msg``; back-pressure (a KEEP_ALL writer whose history is full because a reliable reader
+    stopped acknowledging: ``publish`` raises RCLError) is counted in ``counts[key]``, logged on the
+    first and every 1000th time, and survived. Returns whether the message went out."""
+    from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+
+    try:
+        publisher.publish(msg)
+        return True
+    except _rclpy.RCLError as error:
+        if not node.context.ok():
+            raise  # shutting down: spin_until treats it as the stop it is
+        counts[key] = counts.get(key, 0) + 1
+        if counts[key] == 1 or counts[key] % 1000 == 0:
+            node.get_logger().warning(
+                f"publish on {publisher.topic_name} failed ({counts[key]} so far: "
+                f"{' '.join(str(error).split())[:200]}); a reliable subscriber is not reading (stalled?); "
+                "the message is dropped and the node keeps serving")
+        return False

@@ -32,14 +32,14 @@ from pathlib import Path
 import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
-from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
 from sensor_msgs.msg import Image, Joy
 
 from vkd_env.topics import ACTION_QOS, ACTION_TOPIC, OBS_SUB_QOS, OBS_TOPIC, image_to_observation
 from vkd_env.envs import ENV_IDS
 from vkd_env.errors import VkdError
-from vkd_env.spin import publish_status, spin_until
+from vkd_env.spin import declare_checked, one_line, param_problem, publish_status, spin_until, try_publish
 from vkd_policy import paths
 
 HEADS = ("teacher", "d512", "d16", "d8", "angle", "amplitude")
@@ -47,6 +47,17 @@ BACKENDS = ("fused", "default.qubit", "lightning.qubit")
 DEVICES = ("cpu", "cuda")
 CHOICES = {"head": HEADS, "backend": BACKENDS, "device": DEVICES, "env": paths.ENV_NAMES}
 RELOAD = ("head", "env", "teacher_checkpoint", "head_checkpoint", "backend", "device")
+# (name, default, description, limits, read_only)
+PARAMETERS = (
+    ("head", "angle", "which head serves actions", dict(choices=HEADS), False),
+    ("env", "cartpole", "environment the checkpoints belong to", dict(choices=paths.ENV_NAMES), False),
+    ("teacher_checkpoint", "", "teacher checkpoint (frozen encoder); empty: the shipped one", {}, False),
+    ("head_checkpoint", "", "distilled head checkpoint; empty: the shipped one for `head`", {}, False),
+    ("backend", "fused", "VQC simulator", dict(choices=BACKENDS), False),
+    ("device", "cpu", "torch device", dict(choices=DEVICES), False),
+    ("threads", 1, "torch CPU threads (the env runs beside it)", dict(low=1, high=256), True),
+)
+SPECS = {name: (default, limits) for name, default, _, limits, _ in PARAMETERS}
 
 
 class Unconfigured(Exception):
@@ -88,19 +99,14 @@ class HeadNode(Node):
 
     def __init__(self) -> None:
         super().__init__("head_node")
-        self._declare("head", "angle", f"which head serves actions: {'|'.join(HEADS)}")
-        self._declare("env", "cartpole", "environment the checkpoints belong to: cartpole|acrobot")
-        self._declare("teacher_checkpoint", "", "teacher checkpoint (frozen encoder); empty: the shipped one")
-        self._declare("head_checkpoint", "", "distilled head checkpoint; empty: the shipped one for `head`")
-        self._declare("backend", "fused", f"VQC simulator: {'|'.join(BACKENDS)}")
-        self._declare("device", "cpu", f"torch device: {'|'.join(DEVICES)}")
-        self.declare_parameter("threads", 1, ParameterDescriptor(description="torch CPU threads", read_only=True))
+        for name, default, description, limits, read_only in PARAMETERS:  # a bad value: VkdError naming it
+            declare_checked(self, name, default, description, read_only=read_only, **limits)
         import torch
 
         torch.set_num_threads(max(1, int(self.get_parameter("threads").value)))
         self.policy = None
         self.problem = ""
-        self.counts = {"frames": 0, "actions": 0, "malformed": 0, "swaps": 0}
+        self.counts = {"frames": 0, "actions": 0, "malformed": 0, "swaps": 0, "nonfinite_logits": 0, "publish_failed": 0}
         self.malformed_kinds: dict[str, int] = {}
         self.latency_ms: deque[float] = deque(maxlen=1000)
         self._action_pub = self.create_publisher(Joy, ACTION_TOPIC, ACTION_QOS)
@@ -109,9 +115,6 @@ class HeadNode(Node):
         self._configure(self._config())
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.create_timer(1.0, self._publish_diagnostics)
-
-    def _declare(self, name: str, default: str, description: str) -> None:
-        self.declare_parameter(name, default, ParameterDescriptor(description=description))
 
     def _config(self, **override) -> dict:
         cfg = {name: self.get_parameter(name).value for name in RELOAD}
@@ -123,16 +126,19 @@ class HeadNode(Node):
             self.policy = build_policy(cfg)
             self.problem = ""
             self.get_logger().info(f"serving head {cfg['head']} ({cfg['env']}, backend {cfg['backend']}, {cfg['device']})")
-        except (Unconfigured, VkdError) as error:
-            self.policy, self.problem = None, str(error).replace("\n", " ")
-            self.get_logger().error(self.problem)
+        except Exception as error:  # noqa: BLE001 - any checkpoint failure leaves the node unconfigured, never dead
+            self.policy, self.problem = None, _reason(error)
+            self.get_logger().error(f"unconfigured: {self.problem}" if not self.problem.startswith("unconfigured")
+                                    else self.problem)
 
     def _on_set_parameters(self, params) -> SetParametersResult:
         changes = {}
         for p in params:
-            allowed = CHOICES.get(p.name)
-            if allowed is not None and p.value not in allowed:
-                return SetParametersResult(successful=False, reason=f"{p.name}={p.value!r} is not one of {', '.join(allowed)}")
+            if p.name in SPECS:
+                default, limits = SPECS[p.name]
+                problem = param_problem(p.name, p.value, default, **limits)
+                if problem:
+                    return SetParametersResult(successful=False, reason=problem)
             if p.name in RELOAD:
                 changes[p.name] = p.value
         if not changes:
@@ -140,8 +146,8 @@ class HeadNode(Node):
         cfg = self._config(**changes)
         try:
             policy = build_policy(cfg)  # loaded before anything changes: a failure leaves the old head serving
-        except (Unconfigured, VkdError) as error:
-            reason = str(error).replace("\n", " ")
+        except Exception as error:  # noqa: BLE001 - a checkpoint that does not load is a refused value
+            reason = _reason(error)
             self.get_logger().warning(f"refused {changes}: {reason}")
             return SetParametersResult(successful=False, reason=reason)
         self.policy, self.problem = policy, ""
@@ -168,12 +174,20 @@ class HeadNode(Node):
         if self.policy is None:
             return
         logits = self.policy.logits(obs)[0]
+        if not np.all(np.isfinite(logits)):
+            self.counts["nonfinite_logits"] += 1
+            if self.counts["nonfinite_logits"] == 1 or self.counts["nonfinite_logits"] % 1000 == 0:
+                self.get_logger().error(f"head {self.policy.metadata['head']} gave non-finite logits {logits.tolist()} "
+                                        f"({self.counts['nonfinite_logits']} so far); no action sent (its weights are "
+                                        "NaN/inf or it overflowed: check the checkpoint)")
+            return
         action = Joy()
         action.header.stamp = msg.header.stamp
         action.header.frame_id = str(self.policy.metadata["head"])
         action.axes = [float(v) for v in logits]
         action.buttons = [int(np.argmax(logits))]
-        self._action_pub.publish(action)
+        if not try_publish(self, self._action_pub, action, self.counts):
+            return
         self.counts["actions"] += 1
         self.latency_ms.append(1000 * (time.perf_counter() - start))
 
@@ -184,13 +198,31 @@ class HeadNode(Node):
         if self.latency_ms:
             lat = np.array(self.latency_ms)
             values.update(latency_p50_ms=f"{np.percentile(lat, 50):.3f}", latency_p99_ms=f"{np.percentile(lat, 99):.3f}")
-        publish_status(self, self._diag_pub, "vkd/head_node",
-                       DiagnosticStatus.ERROR if self.problem else DiagnosticStatus.OK, self.problem or "serving", values)
+        level, message = DiagnosticStatus.OK, "serving"
+        if self.counts["nonfinite_logits"] or self.counts["publish_failed"]:
+            level = DiagnosticStatus.WARN
+            message = (f"serving; {self.counts['nonfinite_logits']} frames with non-finite logits and "
+                       f"{self.counts['publish_failed']} failed publishes got no action")
+        if self.problem:
+            level, message = DiagnosticStatus.ERROR, self.problem
+        publish_status(self, self._diag_pub, "vkd/head_node", level, message, values)
+
+
+def _reason(error: Exception) -> str:
+    """One line saying why a configuration was refused (a foreign exception names its type)."""
+    if isinstance(error, (Unconfigured, VkdError)):
+        return one_line(error)
+    return f"the checkpoint does not load ({type(error).__name__}: {' '.join(str(error).split())[:300]})"
 
 
 def main(args: list[str] | None = None) -> int:
     rclpy.init(args=args)
-    node = HeadNode()
+    try:
+        node = HeadNode()
+    except VkdError as error:  # a bad parameter value: one line naming it, exit code 2
+        print(f"head_node: error: {one_line(error)}", file=sys.stderr)
+        rclpy.try_shutdown()
+        return 2
     try:
         spin_until(node)
     finally:

@@ -35,7 +35,10 @@ class Policy(nn.Module):
         return int(self.metadata["n_actions"])
 
     def _obs(self, obs) -> torch.Tensor:
-        x = torch.as_tensor(np.asarray(obs), device=self.device)
+        obs = np.asarray(obs)
+        if not obs.flags.writeable:  # e.g. np.frombuffer of a message: torch wants writable memory
+            obs = obs.copy()
+        x = torch.as_tensor(obs, device=self.device)
         if x.dim() == 3:
             x = x[None]
         if x.shape[1:] != (4, 84, 84):
@@ -55,8 +58,13 @@ class Policy(nn.Module):
 
 
 def _encoder_from(ckpt: checkpoint.Checkpoint) -> NatureCNN:
-    enc = NatureCNN(preprocess=ckpt.metadata.get("preprocess", "scale"))
-    enc.load_state_dict(ckpt.encoder)
+    try:
+        enc = NatureCNN(preprocess=ckpt.metadata.get("preprocess", "scale"))
+        enc.load_state_dict(ckpt.encoder)
+    except (RuntimeError, ValueError, TypeError, KeyError) as error:
+        raise VkdError(f"{ckpt.path}: the stored encoder does not fit the NatureCNN encoder "
+                       f"({type(error).__name__}: {' '.join(str(error).split())[:300]})",
+                       "the checkpoint's metadata and weights disagree; re-create it") from None
     return enc
 
 
@@ -73,7 +81,9 @@ def load_policy(path: str | Path, teacher: str | Path | None = None, backend: st
     if ckpt.encoder is not None and teacher is None:
         encoder = _encoder_from(ckpt)
     else:
-        teacher_path = Path(teacher) if teacher is not None else paths.repo_root() / meta.get("teacher", "")
+        if teacher is None and not meta.get("teacher"):
+            raise VkdError(f"{path} is a {meta['head']!r} head checkpoint that names no teacher", "pass teacher=")
+        teacher_path = Path(teacher) if teacher is not None else paths.repo_root() / meta["teacher"]
         tckpt = checkpoint.load(teacher_path)
         if tckpt.encoder is None:
             raise VkdError(f"{teacher_path} has no encoder", "pass a teacher checkpoint as teacher=")
@@ -89,8 +99,9 @@ def load_policy(path: str | Path, teacher: str | Path | None = None, backend: st
     head = make_head(meta["head"], int(meta["n_actions"]), backend=backend)
     try:
         head.load_state_dict(ckpt.head)
-    except RuntimeError as error:
-        raise VkdError(f"{path}: the stored weights do not fit a {meta['head']!r} head with {meta['n_actions']} actions ({error})",
+    except (RuntimeError, ValueError, TypeError, KeyError) as error:
+        raise VkdError(f"{path}: the stored weights do not fit a {meta['head']!r} head with {meta['n_actions']} actions "
+                       f"({type(error).__name__}: {' '.join(str(error).split())[:300]})",
                        "the checkpoint's metadata and weights disagree; re-create it") from None
     return Policy(encoder, head, meta, device)
 

@@ -66,14 +66,34 @@ def repair(args: argparse.Namespace) -> int:
 
 
 def play(args: argparse.Namespace) -> int:
-    """``vkd bag play``: the player node in this shell's ROS domain (Ctrl-C stops it)."""
+    """``vkd bag play``: the player node in this shell's ROS domain.
+
+    Ctrl-C or SIGTERM (any number of them) stop it cleanly: the signal is passed on to the player,
+    which prints what it played and got answered so far; this command then exits with its code.
+    """
+    import math
     import os
+    import signal
     import subprocess
 
     from vkd_train.launch.processes import ros2_command
 
     if not (Path(args.path) / "metadata.yaml").is_file():
         raise VkdError(f"{args.path} is not a bag directory", "pass a bag written by vkd record")
+    if not (math.isfinite(args.rate) and 0.1 <= args.rate <= 100_000):
+        raise VkdError(f"--rate {args.rate:g} is not a rate in [0.1, 100000] Hz", "pass e.g. --rate 50")
     cmd = [ros2_command(), "run", "vkd_train", "player", "--ros-args", "-p", f"bag:={args.path}",
            "-p", f"mode:={args.mode}", "-p", f"rate_hz:={float(args.rate)}"]
-    return subprocess.call(cmd, env=dict(os.environ))
+    child = subprocess.Popen(cmd, env=dict(os.environ))
+
+    def forward(signum, _frame) -> None:
+        if child.poll() is None:
+            child.send_signal(signum)
+
+    previous = {sig: signal.signal(sig, forward) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        code = child.wait()
+    finally:
+        for sig in previous:  # the player is gone: a late signal must not interrupt this process's exit
+            signal.signal(sig, signal.SIG_IGN)
+    return code if code >= 0 else 128 - code

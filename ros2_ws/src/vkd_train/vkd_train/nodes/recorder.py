@@ -22,7 +22,6 @@ import sys
 import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
-from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.node import Node
 from rclpy.serialization import serialize_message
 from sensor_msgs.msg import Image, JointState, Joy
@@ -30,63 +29,126 @@ from sensor_msgs.msg import Image, JointState, Joy
 from vkd_env.topics import (ACTION_QOS, ACTION_TOPIC, EPISODE_SUB_QOS, EPISODE_TOPIC, OBS_SUB_QOS, OBS_TOPIC,
                               TRANSITION_TOPIC, image_to_observation, stamp_to_ns)
 from vkd_env.errors import VkdError
-from vkd_env.spin import ignore_stop_signals, init_with_stop_flag, spin_until
+from vkd_env.spin import (declare_checked, ignore_stop_signals, init_with_stop_flag, one_line, publish_status, spin_until,
+                          try_publish)
 from vkd_train.bags import schema as bf
+
+
+MALFORMED_KINDS = ("encoding", "size", "data_length")
+# (name, default, description, limits)
+PARAMETERS = (
+    ("teacher", "", "teacher checkpoint that acts and labels every step (required)", {}),
+    ("out", "", "bag directory to create (required; never overwritten)", {}),
+    ("episodes", 0, "episode results to record, then stop (0: see min_steps, or until stopped)", dict(low=0, high=10**9)),
+    ("provenance_b64", "", "the bag's provenance: JSON, base64-encoded (vkd record passes it)", {}),
+    ("block_steps", 64, "steps per written block (a killed recorder loses at most one block)", dict(low=1, high=100_000)),
+    ("min_steps", 0, "stop at the first episode end once this many steps are recorded (0: off)", dict(low=0, high=10**12)),
+    ("max_pending", 1000, "observations answered but not yet completed by a transition that are kept; beyond it "
+                          "the oldest is dropped and counted", dict(low=1, high=1_000_000)),
+)
 
 
 class RecorderNode(Node):
     def __init__(self) -> None:
         super().__init__("recorder")
-        ro = ParameterDescriptor(read_only=True)
-        for name, default in (("teacher", ""), ("out", ""), ("episodes", 0), ("provenance_b64", ""), ("block_steps", 64),
-                              ("min_steps", 0)):
-            self.declare_parameter(name, default, ro)
+        p = {name: declare_checked(self, name, default, description, read_only=True, **limits)
+             for name, default, description, limits in PARAMETERS}
+        import base64
+        import binascii
         import json
 
         import torch
 
         torch.set_num_threads(1)
+        from vkd_env.envs import ENV_IDS
         from vkd_policy import load_policy
         from vkd_train.bags.writer import KDBagWriter
 
-        teacher = self.get_parameter("teacher").value
-        out = self.get_parameter("out").value
+        teacher, out = p["teacher"], p["out"]
         if not teacher or not out:
             raise VkdError("recorder needs -p teacher:=PATH and -p out:=BAG_DIR")
         self.policy = load_policy(teacher, expect_head="teacher")
-        self.episodes = int(self.get_parameter("episodes").value)
-        self.min_steps = int(self.get_parameter("min_steps").value)
-        import base64
-
-        encoded = self.get_parameter("provenance_b64").value
-        provenance = json.loads(base64.b64decode(encoded)) if encoded else {"teacher": teacher}
-        self.writer = KDBagWriter(out, provenance, block_steps=int(self.get_parameter("block_steps").value))
+        self.env_id = str(self.policy.metadata["env_id"])
+        names = [name for name, env_id in ENV_IDS.items() if env_id == self.env_id]
+        if not names:
+            raise VkdError(f"{teacher} is a teacher for {self.env_id}, which no env_node serves",
+                           f"pass a teacher for one of {', '.join(ENV_IDS.values())}")
+        # env_node stamps its frames vkd/<env>/<episode>/<t> and its episode results hardware_id=<env id>
+        self.frame_prefix = f"vkd/{names[0]}/"
+        self.episodes, self.min_steps, self.max_pending = p["episodes"], p["min_steps"], p["max_pending"]
+        encoded = p["provenance_b64"]
+        try:
+            provenance = json.loads(base64.b64decode(encoded, validate=True)) if encoded else {"teacher": teacher}
+        except (binascii.Error, ValueError) as error:
+            raise VkdError(f"parameter provenance_b64 is not base64-encoded JSON ({error})",
+                           "leave it empty, or pass what vkd record passes") from None
+        if not isinstance(provenance, dict):
+            raise VkdError("parameter provenance_b64 must encode a JSON object", "leave it empty")
+        self.writer = KDBagWriter(out, provenance, block_steps=p["block_steps"])
         self.pending: dict[int, tuple] = {}
+        self.answered: dict[int, None] = {}  # recent stamps we answered (bounded): an episode result must end on one
+        self.counts = {"answered": 0, "episodes": 0, "malformed": 0, "foreign": 0, "pending_dropped": 0,
+                       "publish_failed": 0, "unmatched_transitions": 0}
+        self.kinds: dict[str, int] = {}
         self.done_episodes = 0
         self.failed: str | None = None
         self.finished = False
         self.stop_after: int | None = None  # stamp of the last step to record
         self.action_pub = self.create_publisher(Joy, ACTION_TOPIC, ACTION_QOS)
+        self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self.create_subscription(Image, OBS_TOPIC, self._on_observation, OBS_SUB_QOS)
         self.create_subscription(JointState, TRANSITION_TOPIC, self._on_transition, EPISODE_SUB_QOS)
         self.create_subscription(DiagnosticArray, EPISODE_TOPIC, self._on_episode, EPISODE_SUB_QOS)
+        self.create_timer(1.0, self._publish_diagnostics)
         self.get_logger().info(f"recording {teacher} into {out} ({self.episodes or 'until stopped'} episodes)")
+
+    def _skip(self, group: str, kind: str, detail: str) -> None:
+        """Count a skipped message by kind (``malformed`` or ``foreign``); log once per kind."""
+        self.counts[group] += 1
+        key = f"{group}_{kind}"
+        self.kinds[key] = self.kinds.get(key, 0) + 1
+        if self.kinds[key] == 1:
+            self.get_logger().warning(f"skipped a {group} message ({kind}): {detail} (logged once per kind)")
 
     def _on_observation(self, msg: Image) -> None:
         if self.finished or self.stop_after is not None:
             return
+        if not msg.header.frame_id.startswith(self.frame_prefix):
+            self._skip("foreign", "observation", f"frame id {msg.header.frame_id!r} is not {self.frame_prefix}...: "
+                                                 "not from the env_node of this recording")
+            return
         stamp = stamp_to_ns(msg.header.stamp)
-        obs = image_to_observation(msg)
+        try:
+            obs = image_to_observation(msg)
+        except ValueError as error:
+            text = str(error)
+            kind = text.split(" ", 1)[0]
+            self._skip("malformed", {"data": "data_length"}.get(kind, kind) if kind in ("encoding", "size", "data")
+                       else "observation", text)
+            return
         phi = self.policy.features(obs)
         logits = self.policy.head(phi)[0].detach().numpy().astype(np.float32)
         action = int(np.argmax(logits))
+        self.pending.pop(stamp, None)  # a re-sent observation moves to the back
         self.pending[stamp] = (serialize_message(msg), phi[0].numpy(), logits, action)
+        while len(self.pending) > self.max_pending:  # bounded: resets and lost transitions leave entries behind
+            dropped = next(iter(self.pending))
+            del self.pending[dropped]
+            self.counts["pending_dropped"] += 1
+            if self.counts["pending_dropped"] == 1:
+                self.get_logger().warning(f"more than {self.max_pending} observations await their transition; dropping "
+                                          "the oldest (counted as pending_dropped; logged once)")
+        self.answered.pop(stamp, None)
+        self.answered[stamp] = None
+        while len(self.answered) > max(4 * self.max_pending, 4096):
+            del self.answered[next(iter(self.answered))]
         reply = Joy()
         reply.header.stamp = msg.header.stamp
         reply.header.frame_id = "teacher"
         reply.axes = [float(v) for v in logits]
         reply.buttons = [action]
-        self.action_pub.publish(reply)
+        if try_publish(self, self.action_pub, reply, self.counts):
+            self.counts["answered"] += 1
 
     def _guard(self, write) -> None:
         try:
@@ -100,9 +162,15 @@ class RecorderNode(Node):
         if self.finished:
             return
         stamp = stamp_to_ns(msg.header.stamp)
+        if len(msg.position) != 5 or not np.all(np.isfinite(msg.position)):
+            self._skip("malformed", "transition", f"transition {stamp} has position {list(msg.position)[:8]}, "
+                                                  "expected 5 finite values (reward, terminated, truncated, episode, t)")
+            return
         part = self.pending.pop(stamp, None)
         if part is None:
-            self.get_logger().warning(f"transition {stamp} answers no observation of ours; skipped")
+            self.counts["unmatched_transitions"] += 1
+            if self.counts["unmatched_transitions"] == 1:
+                self.get_logger().warning(f"transition {stamp} answers no observation of ours; skipped (logged once)")
             return
         obs_cdr, phi, logits, action = part
         self._guard(lambda: self.writer.add_step(stamp, obs_cdr, bf.encode_features(phi),
@@ -118,14 +186,39 @@ class RecorderNode(Node):
     def _on_episode(self, msg: DiagnosticArray) -> None:
         if self.finished:
             return
+        if len(msg.status) != 1:
+            self._skip("malformed", "episode", f"an episode result with {len(msg.status)} statuses, expected 1")
+            return
+        status, stamp = msg.status[0], stamp_to_ns(msg.header.stamp)
+        if status.hardware_id != self.env_id or not status.name.startswith("vkd/episode/"):
+            self._skip("foreign", "episode", f"episode result {status.name!r} from {status.hardware_id!r}: "
+                                             f"not this recording's env_node ({self.env_id})")
+            return
+        if stamp not in self.answered:
+            self._skip("foreign", "episode", f"episode result {status.name!r} ends on stamp {stamp}, "
+                                             "an observation this recorder never answered")
+            return
+        values = {kv.key: kv.value for kv in status.values}
+        if values.get("aborted") == "true":
+            self.pending.pop(stamp, None)  # an abandoned step never gets its transition
         self._guard(lambda: self.writer.add_episode(stamp_to_ns(msg.header.stamp), serialize_message(msg)))
         self.done_episodes += 1
-        values = {kv.key: kv.value for kv in msg.status[0].values}
+        self.counts["episodes"] = self.done_episodes
         self.get_logger().info(f"episode {values.get('episode')}: return {values.get('return')}, "
                                f"{values.get('length')} steps ({self.writer.steps} recorded)")
         if (self.episodes and self.done_episodes >= self.episodes) or (self.min_steps and self.writer.steps >= self.min_steps):
             self.stop_after = stamp_to_ns(msg.header.stamp)
             self._check_done()
+
+    def _publish_diagnostics(self) -> None:
+        from diagnostic_msgs.msg import DiagnosticStatus
+
+        values = {"steps": str(self.writer.steps), "pending": str(len(self.pending)),
+                  **{k: str(v) for k, v in self.counts.items()}, **{k: str(v) for k, v in self.kinds.items()}}
+        skipped = self.counts["malformed"] + self.counts["foreign"] + self.counts["publish_failed"]
+        level = DiagnosticStatus.ERROR if self.failed else DiagnosticStatus.WARN if skipped else DiagnosticStatus.OK
+        publish_status(self, self.diag_pub, "vkd/recorder", level,
+                       self.failed or (f"{skipped} messages skipped" if skipped else "recording"), values)
 
     def close(self) -> int:
         """Close the bag: properly if all went well, cut back to the last block after a write error."""
@@ -156,7 +249,7 @@ def main(args: list[str] | None = None) -> int:
     try:
         node = RecorderNode()
     except VkdError as error:
-        print(f"recorder: error: {error}", file=sys.stderr)
+        print(f"recorder: error: {one_line(error)}", file=sys.stderr)
         rclpy.try_shutdown()
         return 2
     code = 0

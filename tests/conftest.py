@@ -13,8 +13,11 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 INSTALL = ROOT / "ros2_ws" / "install"
 
-# One DDS domain per test run, discovery kept on loopback: parallel runs never see each other.
-os.environ.setdefault("ROS_DOMAIN_ID", str(1 + os.getpid() % 100))
+# One DDS domain per test run, never the shell's, discovery kept on loopback: a domain in 1..50 that
+# this run holds a lock on (vkd's own loops take 51..100 the same way), so parallel runs never meet.
+from vkd_train.launch.processes import claim_domain  # noqa: E402
+
+os.environ["ROS_DOMAIN_ID"] = str(claim_domain(range(1, 51)))
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 os.environ.setdefault("PYTHONUNBUFFERED", "1")
 if "AMENT_PREFIX_PATH" not in os.environ and INSTALL.is_dir():

@@ -1,21 +1,48 @@
-"""The whole loop over ROS 2: env_node + head_node give the same returns as in-process evaluation."""
+"""The whole loop over ROS 2: env_node + head_node apply, step by step, what in-process evaluation does.
+
+Compared per step: the observation the env published (its hash), the logits and the action that
+answered it, the reward. The policies are frame-dependent test models (``tests/models.py``), so a
+stale, transposed or dropped frame changes actions and logits and fails the test.
+"""
 from __future__ import annotations
 
 import pytest
 
-from models import make_models
+from models import N_ACTIONS, make_models
+from steptrace import StepTrace, action_shares, assert_same_steps
 from vkd_policy import load_policy
-from vkd_train.learn.evaluation import evaluate
-from vkd_train.launch.ros_eval import evaluate_over_ros
+from vkd_train.launch.ros_eval import RosLoop
+from vkd_train.learn.evaluation import trace
 
 
+def ros_trace(env, head, teacher, ckpt, episodes: range, seed):
+    """Steps of ``episodes`` over ROS. Episode 0 is not among them: its first action can go out
+    before this listener has discovered the head that sends it (DDS volatile writers do not resend)."""
+    assert episodes.start >= 1
+    loop = RosLoop(env, head, teacher, ckpt, seed=seed, episodes=episodes.stop, attach=StepTrace)
+    try:
+        loop.spin_until(lambda: len(loop.episodes) >= episodes.stop, 300, f"{episodes.stop} episodes")
+        lengths = {int(e["episode"]): int(e["length"]) for e in loop.episodes}
+        n = sum(lengths[k] for k in episodes)
+        loop.spin_until(lambda: len(loop.attached.steps(episodes)) >= n, 30, "every transition")
+        return loop.attached.steps(episodes), loop.episodes
+    finally:
+        loop.close()
+
+
+@pytest.mark.ros
 @pytest.mark.slow
-@pytest.mark.parametrize("env,head", [("cartpole", "d8"), ("acrobot", "angle")])
-def test_evaluation_over_ros_equals_in_process(tmp_path, env, head):
-    home = make_models(tmp_path, env=env, heads=(head,))
+@pytest.mark.parametrize("env,head", [("cartpole", "d8"), ("acrobot", "angle"), ("acrobot", "teacher"),
+                                      ("acrobot", "amplitude")])
+def test_every_step_over_ros_equals_in_process(tmp_path, env, head):
+    home = make_models(tmp_path, env=env, heads=() if head == "teacher" else (head,))
     teacher = home / f"models/teachers/{env}_seed0.pt"
-    ckpt = home / f"models/heads/{env}_seed0_{head}.pt"
-    over_ros = evaluate_over_ros(env, head, teacher, ckpt, episodes=3, seed=11, timeout=300)
-    policy = load_policy(ckpt, teacher=teacher)
-    local = evaluate(policy.act, env, episodes=3, seed=11)
-    assert over_ros["returns"] == local["returns"]
+    ckpt = None if head == "teacher" else home / f"models/heads/{env}_seed0_{head}.pt"
+    episodes = range(1, 3 if env == "cartpole" else 4)
+    got, results = ros_trace(env, head, teacher, ckpt, episodes, seed=11)
+    policy = load_policy(ckpt or teacher, teacher=teacher if ckpt else None)
+    want = trace(policy, env, len(episodes), seed=11, first=episodes.start)
+    assert min(action_shares(want, N_ACTIONS[env])) >= 0.1  # the comparison can see a wrong frame
+    assert_same_steps(got, want)
+    returns = {int(e["episode"]): float(e["return"]) for e in results}
+    assert [returns[k] for k in episodes] == [sum(s["reward"] for s in want if s["episode"] == k) for k in episodes]

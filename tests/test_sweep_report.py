@@ -17,7 +17,7 @@ VKD = str(Path(sys.executable).parent / "vkd")
 @pytest.mark.slow
 def test_sweep_runs_the_grid_resumes_and_reports_failures_then_report_tables(tmp_path):
     for seed in (0, 1):
-        home = make_models(tmp_path / f"home{seed}", env="acrobot", seed=seed)
+        home = make_models(tmp_path / f"home{seed}", env="acrobot", heads=(), seed=seed)
         (tmp_path / "teachers").mkdir(exist_ok=True)
         (home / "models/teachers/acrobot_seed0.pt").rename(tmp_path / "teachers" / f"acrobot_seed{seed}.pt")
     cfg = {"envs": ["acrobot"], "teacher_seeds": [0, 1], "heads": ["d8", "angle"], "budgets": ["full", 150],
@@ -66,10 +66,10 @@ def test_sweep_runs_the_grid_resumes_and_reports_failures_then_report_tables(tmp
 def test_the_ray_executor_on_a_local_ray_gives_the_local_pool_s_results(tmp_path):
     import torch
 
-    home = make_models(tmp_path / "home", env="cartpole", seed=0)
+    home = make_models(tmp_path / "home", env="acrobot", heads=(), seed=0)
     results = {}
     for executor in ("local", "ray"):
-        cfg = {"envs": ["cartpole"], "teacher_seeds": [0], "heads": ["d8", "angle"], "budgets": ["full"],
+        cfg = {"envs": ["acrobot"], "teacher_seeds": [0], "heads": ["d8", "angle"], "budgets": ["full"],
                "replicas": [0], "teachers": str(home / "models/teachers/{env}_seed{teacher_seed}.pt"),
                "bags": str(tmp_path / "bags/{env}_seed{teacher_seed}"), "record": {"steps": 150, "seed": 0},
                "distill": {"epochs": 2, "eval_every": 1, "eval_episodes": 4}, "out": str(tmp_path / executor)}

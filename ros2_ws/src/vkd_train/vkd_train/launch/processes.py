@@ -1,22 +1,57 @@
-"""Where vkd finds ``ros2`` and which private DDS domain a loop it starts runs on."""
+"""Where vkd finds ``ros2``, and which private DDS domain a loop it starts runs on."""
 from __future__ import annotations
 
+import fcntl
 import os
 import shutil
 import sys
+import tempfile
+
+from vkd_env.errors import VkdError
+
+#: Domains vkd takes for the loops it starts itself (``vkd record``, evaluation over ROS, benches).
+PRIVATE_DOMAINS = range(51, 101)
+_claimed: dict[int, int] = {}  # domain -> the fd of its lock file, held while this process lives
 
 
 def ros2_command() -> str:
     return shutil.which("ros2") or os.path.join(os.path.dirname(sys.executable), "ros2")
 
 
-def private_domain() -> int:
-    """A ROS_DOMAIN_ID for a private loop, in 51..100.
+def claim_domain(domains: range = PRIVATE_DOMAINS) -> int:
+    """A ROS_DOMAIN_ID from ``domains`` that no other process on this machine has claimed.
 
-    Inside 0..101, the range whose DDS ports stay below Linux's ephemeral ports; taken from the
-    process id, and never this shell's own ``ROS_DOMAIN_ID``, so a loop does not talk to the
-    user's other nodes.
+    Inside 0..101, the range whose DDS ports stay below Linux's ephemeral ports. Never this shell's own
+    ``ROS_DOMAIN_ID``, so a loop does not talk to the user's other nodes. The claim is an exclusive
+    ``flock`` on ``$TMPDIR/vkd-ros-domain-<id>.lock``, released when the process ends (also when it is
+    killed), so two loops started at once -- two test runs, two ``vkd record`` -- never share a domain.
+    A process asking again gets the domain it already holds.
+
+    Raises:
+        VkdError: every domain of ``domains`` is taken.
     """
-    own = os.environ.get("ROS_DOMAIN_ID", "0")
-    domain = 51 + os.getpid() % 50
-    return domain if str(domain) != own else 51 + (domain - 50) % 50
+    for domain in domains:
+        if domain in _claimed:
+            return domain
+    own = os.environ.get("ROS_DOMAIN_ID", "")
+    start = os.getpid() % len(domains)
+    for k in range(len(domains)):
+        domain = domains[(start + k) % len(domains)]
+        if str(domain) == own:
+            continue
+        path = os.path.join(tempfile.gettempdir(), f"vkd-ros-domain-{domain}.lock")
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o600)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            os.close(fd)
+            continue
+        _claimed[domain] = fd
+        return domain
+    raise VkdError(f"every ROS domain in {domains.start}..{domains.stop - 1} is taken by another vkd process",
+                   "wait for the other loops to finish, or pass a domain yourself (--domain-id)")
+
+
+def private_domain() -> int:
+    """The private ROS_DOMAIN_ID (51..100) of this process's loops: :func:`claim_domain`."""
+    return claim_domain(PRIVATE_DOMAINS)

@@ -23,7 +23,10 @@ class RosLoop:
     """env_node + head_node processes and an rclpy listener for episode results and diagnostics."""
 
     def __init__(self, env: str, head: str, teacher: str | Path, head_checkpoint: str | Path | None = None,
-                 seed: int = 0, episodes: int = 0, domain: int | None = None, backend: str = "fused"):
+                 seed: int = 0, episodes: int = 0, domain: int | None = None, backend: str = "fused",
+                 attach=None):
+        """``attach(node)``, if given, is called with the listener node before any process starts (to add
+        subscriptions of one's own, e.g. a per-step trace); its result is kept as ``self.attached``."""
         import rclpy
         from diagnostic_msgs.msg import DiagnosticArray
         from rclpy.node import Node
@@ -51,6 +54,7 @@ class RosLoop:
         self.diagnostics: dict[str, dict] = {}
         episode_sub = self.node.create_subscription(DiagnosticArray, EPISODE_TOPIC, self._on_episode, EPISODE_SUB_QOS)
         self.node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, 10)
+        self.attached = attach(self.node) if attach is not None else None
         # Order matters: a lockstep env_node cannot step before a policy answers, so the policy starts
         # only once this listener has matched the env's episode writer. Discovery can take seconds, and
         # an env that finished before the listener found it would take its results with it.
@@ -58,6 +62,10 @@ class RosLoop:
         self.env_proc = self.start_env()
         try:
             self.spin_until(lambda: episode_sub.get_publisher_count() >= 1, 60, "the env_node to be discovered")
+            # every listener on a topic the env publishes has matched it too, so none misses the first step
+            from_env = [s for s in self.node.subscriptions if not s.topic_name.endswith(("/action", "/diagnostics"))]
+            self.spin_until(lambda: all(s.get_publisher_count() >= 1 for s in from_env), 60,
+                            "the listeners to match the env_node")
         except BaseException:
             self.close()
             raise

@@ -65,6 +65,39 @@ def evaluate(act: ActFn, env: str, episodes: int = 100, seed: int = 0, n_envs: i
             "steps_per_s": steps / max(wall, 1e-9)}
 
 
+def observation_sha256(obs: np.ndarray) -> str:
+    """The hash of one [4, 84, 84] uint8 observation, as :func:`trace` and a ROS listener compute it."""
+    import hashlib
+
+    return hashlib.sha256(np.ascontiguousarray(obs, dtype=np.uint8).tobytes()).hexdigest()
+
+
+def trace(policy, env: str, episodes: int, seed: int = 0, first: int = 0) -> list[dict]:
+    """Every step of greedy episodes ``first .. first + episodes - 1``, one env stepped one by one as
+    ``env_node`` steps it (episode k seeded ``seed + k``): episode, t, observation hash, logits, action
+    and reward.
+
+    The per-step reference that every other route (ROS, a bag replay) is compared with.
+    """
+    from vkd_env.envs import MAX_STEPS, PixelEnv
+
+    pixel_env = PixelEnv(env)
+    steps = []
+    for episode in range(first, first + episodes):
+        obs, _ = pixel_env.reset(seed=seed + episode)
+        done, t = False, 0
+        while not done:
+            logits = policy.logits(obs[None])[0]
+            action = int(np.argmax(logits))
+            steps.append({"episode": episode, "t": t, "obs_sha256": observation_sha256(obs),
+                          "logits": [float(x) for x in logits], "action": action})
+            obs, reward, terminated, truncated, _ = pixel_env.step(action)
+            steps[-1]["reward"] = float(reward)
+            done, t = terminated or truncated or t + 1 >= MAX_STEPS, t + 1
+    pixel_env.close()
+    return steps
+
+
 def policy_act(policy) -> ActFn:
     return lambda obs: policy.act(obs)
 

@@ -1,0 +1,77 @@
+"""Per-step traces of a loop over ROS, to compare with :func:`vkd_train.learn.evaluation.trace`.
+
+A :class:`StepTrace` listens beside a running loop to the observations, actions and transitions,
+and turns them into one record per applied step: episode, t, the hash of the observation the env
+published, and the logits and action that answered it. :func:`assert_same_steps` compares two
+traces step by step and names the first step that differs (a return says nothing of which frame
+went wrong, and equal returns of a policy that ignores its frames prove nothing).
+"""
+from __future__ import annotations
+
+import numpy as np
+from sensor_msgs.msg import Image, JointState, Joy
+
+from vkd_env.topics import ACTION_QOS, EPISODE_SUB_QOS, OBS_SUB_QOS, image_to_observation, stamp_to_ns
+from vkd_train.learn.evaluation import observation_sha256
+
+
+class StepTrace:
+    """Observations (by stamp), actions (by stamp) and applied transitions seen on ``node``."""
+
+    def __init__(self, node, prefix: str = "/vkd"):
+        self.observations: dict[int, list[str]] = {}  # stamp -> hashes of every copy published
+        self.actions: dict[int, list[tuple[str, list[float], list[int]]]] = {}  # stamp -> (head, logits, buttons)
+        self.transitions: list[tuple[int, int, int, float]] = []  # (stamp, episode, t, reward) in arrival order
+        node.create_subscription(Image, f"{prefix}/observation", self._on_obs, OBS_SUB_QOS)
+        node.create_subscription(Joy, f"{prefix}/action", self._on_action, ACTION_QOS)
+        node.create_subscription(JointState, f"{prefix}/transition", self._on_transition, EPISODE_SUB_QOS)
+
+    def _on_obs(self, msg: Image) -> None:
+        try:
+            digest = observation_sha256(image_to_observation(msg))
+        except ValueError:
+            digest = "malformed"
+        self.observations.setdefault(stamp_to_ns(msg.header.stamp), []).append(digest)
+
+    def _on_action(self, msg: Joy) -> None:
+        self.actions.setdefault(stamp_to_ns(msg.header.stamp), []).append(
+            (msg.header.frame_id, [float(x) for x in msg.axes], [int(b) for b in msg.buttons]))
+
+    def _on_transition(self, msg: JointState) -> None:
+        self.transitions.append((stamp_to_ns(msg.header.stamp), int(msg.position[3]), int(msg.position[4]),
+                                 float(msg.position[0])))
+
+    def steps(self, episodes: range | None = None) -> list[dict]:
+        """One record per applied step of ``episodes`` (default all), in the order the env applied them."""
+        out = []
+        for stamp, episode, t, reward in self.transitions:
+            if episodes is not None and episode not in episodes:
+                continue
+            hashes = [h for h in self.observations.get(stamp, []) if h != "malformed"]
+            answers = [a for a in self.actions.get(stamp, []) if len(a[2]) == 1]
+            out.append({"episode": episode, "t": t, "stamp": stamp, "reward": reward,
+                        "obs_sha256": hashes[0] if hashes else None,
+                        "obs_copies": sorted(set(hashes)),
+                        "logits": answers[0][1] if answers else None,
+                        "action": answers[0][2][0] if answers else None,
+                        "head": answers[0][0] if answers else None})
+        return out
+
+
+def assert_same_steps(got: list[dict], want: list[dict], logits_atol: float = 1e-5, what: str = "over ROS") -> None:
+    """Every step equal: same (episode, t), observation hash, action and logits (to ``logits_atol``)."""
+    assert len(got) == len(want), f"{what}: {len(got)} steps, in process {len(want)}"
+    for k, (g, w) in enumerate(zip(got, want)):
+        where = f"{what}: step {k} (episode {w['episode']}, t {w['t']})"
+        assert (g["episode"], g["t"]) == (w["episode"], w["t"]), f"{where}: got episode {g['episode']}, t {g['t']}"
+        assert g["obs_sha256"] == w["obs_sha256"], f"{where}: the observation differs"
+        assert len(g.get("obs_copies", [g["obs_sha256"]])) <= 1, f"{where}: copies of one stamp differ"
+        assert g["action"] == w["action"], f"{where}: action {g['action']}, in process {w['action']}"
+        assert g["logits"] is not None and np.allclose(g["logits"], w["logits"], rtol=0, atol=logits_atol), (
+            f"{where}: logits {g['logits']} vs {w['logits']}")
+        if "reward" in g and "reward" in w:
+            assert g["reward"] == w["reward"], f"{where}: reward {g['reward']} vs {w['reward']}"
+
+
+def action_shares(steps: list[dict], n_actions: int) -> np.ndarray:
+    return np.bincount([s["action"] for s in steps], minlength=n_actions) / max(1, len(steps))

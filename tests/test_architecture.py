@@ -168,7 +168,7 @@ sys.exit(1 if failed else 0)
 
 
 def test_every_non_node_module_imports_without_rclpy():
-    core = sorted(set(module_files()) - ROS_MODULES)
+    core = sorted(m for m in set(module_files()) - ROS_MODULES if not m.endswith(".__main__"))  # scripts
     assert "vkd_train.bags.dataset" in core and "vkd_policy.heads" in core
     done = subprocess.run([sys.executable, "-c", BLOCK_ROS, *core], capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stdout + done.stderr

@@ -15,6 +15,7 @@ import pytest
 import yaml
 
 from models import make_models
+from steptrace import assert_same_steps
 from vkd_env.errors import VkdError
 from vkd_train.bags import schema as bf
 from vkd_train.bags import dataset
@@ -54,14 +55,13 @@ def test_recorded_bag_is_rosbag2_v9_mcap_with_provenance_and_teacher_returns(rec
         assert key in prov
     data = dataset.load(recorded)
     assert data.n_episodes == 4 and topics[bf.FEATURES]["message_count"] == len(data)
-    # the recorded episodes are the teacher's own greedy episodes with seeds 3, 4, 5, 6
+    # every recorded step is the teacher's own greedy step of episodes seeded 3, 4, 5, 6: the same
+    # observation, logits, action and reward as stepping the env in process (the teacher uses both actions)
     from vkd_policy import load_policy
-    from vkd_train.learn.evaluation import evaluate
+    from vkd_train.learn.evaluation import trace
 
     policy = load_policy(teacher)
-    ref = evaluate(policy.act, "cartpole", episodes=4, seed=3)
-    returns = [float(data.rewards[data.episode_ids == e].sum()) for e in np.unique(data.episode_ids)]
-    assert returns == ref["returns"]
+    assert_same_steps(bag_steps(recorded), trace(policy, "cartpole", 4, seed=3), what="recorded")
     # features and logits are the teacher's on the recorded observations
     from rosbags.highlevel import AnyReader
 
@@ -94,8 +94,20 @@ def test_an_existing_bag_path_is_never_overwritten(recorded, teacher):
     assert sorted((p.name, p.stat().st_size) for p in recorded.iterdir()) == before
 
 
-def _start_pair(procs, teacher, out, episodes, domain, **popen):
-    env = dict(os.environ, ROS_DOMAIN_ID=str(domain))
+def bag_steps(bag: Path) -> list[dict]:
+    """The steps a KD bag recorded, shaped like :func:`vkd_train.learn.evaluation.trace`'s."""
+    from vkd_train.learn.evaluation import observation_sha256
+
+    stamps, frames = dataset.read_observations(bag)
+    arrays = dataset.read_bag(bag)
+    assert np.array_equal(stamps, arrays.stamps)
+    return [{"episode": int(tr[3]), "t": int(tr[4]), "obs_sha256": observation_sha256(f), "logits": list(z),
+             "action": int(a), "reward": float(tr[0])}
+            for f, z, a, tr in zip(frames, arrays.logits, arrays.actions, arrays.transitions)]
+
+
+def _start_pair(procs, teacher, out, episodes, **popen):
+    env = dict(os.environ)  # this test run's own domain (conftest)
     rec = procs.start([ROS2, "run", "vkd_train", "recorder", "--ros-args", "-p", f"teacher:={teacher}",
                        "-p", f"out:={out}", "-p", f"episodes:={episodes}"], env=env, **popen)
     node = procs.start([ROS2, "run", "vkd_env", "env_node", "--ros-args", "-p", "env:=cartpole",
@@ -117,7 +129,7 @@ def _wait_steps(out: Path, minimum_bytes: int, timeout: float = 60):
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_signals_mid_episode_leave_a_closed_readable_bag(procs, teacher, tmp_path, sig):
     out = tmp_path / "sig"
-    rec, _ = _start_pair(procs, teacher, out, 200, 40 + int(sig))
+    rec, _ = _start_pair(procs, teacher, out, 200)
     _wait_steps(out, 200_000)
     for _ in range(30):  # an impatient user: the signals keep coming while the bag is being closed
         rec.send_signal(sig)
@@ -151,7 +163,7 @@ def test_ctrl_c_on_vkd_record_closes_the_bag_without_a_traceback(procs, teacher,
 @pytest.mark.slow
 def test_sigkill_then_repair_keeps_all_but_the_last_block(procs, teacher, tmp_path):
     out = tmp_path / "kill"
-    rec, _ = _start_pair(procs, teacher, out, 200, 47)
+    rec, _ = _start_pair(procs, teacher, out, 200)
     _wait_steps(out, 600_000)
     os.killpg(rec.pid, signal.SIGKILL)
     rec.wait(timeout=10)
@@ -178,7 +190,7 @@ def test_a_write_error_stops_the_recording_and_leaves_a_readable_bag(procs, teac
     def limit_files():
         resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
 
-    rec, _ = _start_pair(procs, teacher, out, 500, 49, preexec_fn=limit_files)
+    rec, _ = _start_pair(procs, teacher, out, 500, preexec_fn=limit_files)
     log, _ = rec.communicate(timeout=120)
     assert rec.returncode == 1, log
     assert "write error" in log and "readable" in log
@@ -221,18 +233,60 @@ def test_budget_takes_whole_episodes_deterministically(tmp_path):
     np.testing.assert_array_equal(a.features, b.features)
     c = dataset.load(bag, budget=17, seed=2)
     assert not np.array_equal(a.episode_ids, c.episode_ids)
-    assert len(dataset.load(bag, budget=3, seed=0)) == 3  # not one episode fits: the first is cut
+    with pytest.warns(UserWarning):
+        assert len(dataset.load(bag, budget=3, seed=0)) == 3  # not one episode fits: the first is cut
+
+
+SAMPLE = Path(__file__).resolve().parents[1] / "bags" / "samples" / "acrobot_seed0_3ep"
+
+
+def _play(procs, tmp_path, bag, env_name, home, *mode):
+    """``vkd bag play BAG`` against a head_node serving the teacher; (stdout, stderr, exit code)."""
+    env = dict(os.environ, VKD_HOME=str(home))
+    with open(tmp_path / "head_node.log", "w") as log:
+        head = procs.start([ROS2, "run", "vkd_policy", "head_node", "--ros-args", "-p", "head:=teacher",
+                            "-p", f"env:={env_name}"], env=env, stdout=log)
+    done = subprocess.run([VKD, "bag", "play", str(bag), *mode], env=env, capture_output=True, text=True, timeout=300)
+    assert head.poll() is None, (tmp_path / "head_node.log").read_text()
+    assert "Traceback" not in done.stdout + done.stderr
+    return done.stdout, done.stderr, done.returncode
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_player_replays_a_recorded_bag_in_lockstep_and_every_answer_is_the_recorded_action(procs, recorded,
+                                                                                          teacher, tmp_path):
+    out, err, code = _play(procs, tmp_path, recorded, "cartpole", teacher.parents[2])
+    steps = len(dataset.load(recorded))
+    assert code == 0, out + err
+    assert f"answered {steps}/{steps} observations (0 published ones unanswered); action agreement with the " \
+           f"teacher 1.0000 over the {steps} answered" in out
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+@pytest.mark.parametrize("mode", [(), ("--mode", "rate", "--rate", "100")])
+def test_player_replays_the_committed_sample_bag_with_its_varying_frame_ids(procs, tmp_path, mode):
+    steps = len(dataset.load(SAMPLE))
+    assert steps > 100  # episodes past t = 9 and 99: frame ids of three lengths
+    out, err, code = _play(procs, tmp_path, SAMPLE, "acrobot", SAMPLE.parents[2], *mode)
+    assert code == 0, out + err
+    answered = int(out.split("answered ")[1].split("/")[0])
+    assert f"/{steps} observations" in out and "action agreement with the teacher 1.0000" in out, out
+    if mode:  # rate mode: an unanswered frame is reported and warned about, never silent
+        assert answered == steps or ("unanswered" in out and "warning" in err), out + err
+    else:
+        assert answered == steps, out
 
 
 @pytest.mark.slow
-def test_player_replays_a_bag_in_lockstep_with_a_head_node(procs, recorded, teacher):
-    env = dict(os.environ, ROS_DOMAIN_ID="61", VKD_HOME=str(teacher.parents[2]))
-    head = procs.start([ROS2, "run", "vkd_policy", "head_node", "--ros-args", "-p", "head:=teacher"], env=env)
-    done = subprocess.run([VKD, "bag", "play", str(recorded)], env=env, capture_output=True, text=True, timeout=120)
-    assert done.returncode == 0, done.stdout + done.stderr
-    steps = len(dataset.load(recorded))
-    assert f"answered {steps}/{steps} observations; action agreement with the teacher 1.0000" in done.stdout
-    assert head.poll() is None
+def test_agreement_on_the_committed_acrobot_sample_bag():
+    out = subprocess.run([VKD, "agreement", "--bag", str(SAMPLE), "--policy",
+                          str(SAMPLE.parents[2] / "models/teachers/acrobot_seed0.pt"), "--json"],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    r = json.loads(out.stdout)
+    assert r["steps"] == len(dataset.load(SAMPLE)) and r["agreement"] == 1.0 and r["mean_kl"] < 1e-9
 
 
 @pytest.mark.slow
@@ -241,8 +295,10 @@ def test_agreement_of_a_student_against_the_recorded_teacher(recorded, teacher):
                          capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     r = json.loads(out.stdout)
-    assert r["agreement"] == 1.0 and r["mean_kl"] < 1e-6  # the teacher agrees with itself
+    # the teacher agrees with itself; recomputing in batches moves logits by rounding only (an off-by-one
+    # pairing of frames and recorded logits gives a KL of ~1e-4 with this frame-dependent teacher)
+    assert r["agreement"] == 1.0 and r["mean_kl"] < 1e-9
     head = teacher.parents[1] / "heads" / "cartpole_seed0_d8.pt"
     r = json.loads(subprocess.run([VKD, "agreement", "--bag", str(recorded), "--policy", str(head), "--teacher",
                                    str(teacher), "--json"], capture_output=True, text=True, timeout=120).stdout)
-    assert 0.0 <= r["agreement"] <= 1.0 and r["mean_kl"] > 0  # an untrained head differs
+    assert 0.9 <= r["agreement"] < 1.0 and r["mean_kl"] > 1e-6  # a fitted head follows, not exactly

@@ -622,11 +622,12 @@ def test_a_compile_failure_falls_back_with_the_compilers_error_once(fresh_cache,
         torch.manual_seed(0)
         x, w = torch.rand(9, 8), (torch.rand(2, 8, 2) * 6).requires_grad_()
         got = fused.angle_circuit(x, w)
-        direct = circuit_c.circuit("angle", x, w)  # the direct entry falls back as well
+        with pytest.raises(RuntimeError, match="not available"):  # the direct entry says where to go
+            circuit_c.circuit("angle", x, w)
     circuit_warnings = [str(c.message) for c in caught if issubclass(c.category, cbuild.NativeFallbackWarning)]
     assert len(circuit_warnings) == 1 and "vkd_circuit" in circuit_warnings[0]
     want = fused.angle_circuit_torch(x, w)
-    assert torch.equal(got, want) and torch.equal(direct, want)
+    assert torch.equal(got, want)
 
 
 def test_a_compile_error_in_the_source_is_reported(fresh_cache):

@@ -8,7 +8,7 @@ import torch
 from models import make_models
 from vkd_env.errors import VkdError
 from vkd_policy import load_policy
-from vkd_policy.encoder import NatureCNN, random_encoder
+from vkd_policy.encoder import NatureCNN, random_encoder, state_sha256
 from vkd_policy.heads import make_head
 from vkd_policy.policy import save_head
 
@@ -48,9 +48,12 @@ def test_mismatches_are_refused_with_the_reason(tmp_path):
         load_policy(head, teacher=home / "models/teachers/cartpole_seed0.pt", expect_head="angle")
     with pytest.raises(VkdError, match="has 2 actions, the environment has 3"):
         load_policy(head, teacher=home / "models/teachers/cartpole_seed0.pt", expect_actions=3)
-    acro = make_models(tmp_path / "acro", env="acrobot", seed=0)
+    cartpole_teacher = load_policy(home / "models/teachers/cartpole_seed0.pt")
+    acro = tmp_path / "acrobot_d8.pt"  # a head on this encoder, for another env
+    save_head(acro, "d8", make_head("d8", 3), 3, "vkd/AcrobotPixels-v0",
+              state_sha256(cartpole_teacher.encoder.state_dict()), "models/teachers/cartpole_seed0.pt", {})
     with pytest.raises(VkdError, match="does not fit teacher"):
-        load_policy(acro / "models/heads/acrobot_seed0_d8.pt", teacher=home / "models/teachers/cartpole_seed0.pt")
+        load_policy(acro, teacher=home / "models/teachers/cartpole_seed0.pt")
     bad = tmp_path / "bad.pt"
     bad.write_bytes(b"not a checkpoint")
     with pytest.raises(VkdError, match="not a readable torch checkpoint"):

@@ -238,26 +238,16 @@ class CircuitFunction(torch.autograd.Function):
         return None, grad_in, grad_w.to(weights.dtype) if ctx.needs_input_grad[2] else None
 
 
-def _torch_circuit(kind: str, inputs: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
-    """The same circuit with torch ops (vkd_policy.fused), where the C kernels are not available."""
-    from vkd_policy import fused
-    from vkd_policy.heads import ZERO_NORM
-
-    if kind == "angle":
-        return fused.angle_circuit_torch(inputs, weights)
-    if kind == "amplitude_raw":  # the zero rule of heads.circuit_inputs
-        norm = inputs.norm(dim=-1, keepdim=True)
-        state = inputs / norm.clamp_min(ZERO_NORM)
-        inputs = torch.where(norm < ZERO_NORM, torch.full_like(inputs, inputs.shape[-1] ** -0.5), state)
-    return fused.amplitude_circuit_torch(inputs, weights)
-
-
 def circuit(kind: str, inputs: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
-    """<Z_q> of the ``kind`` circuit by the C kernels (arguments checked first; torch ops where the
-    kernels are not available)."""
+    """<Z_q> of the ``kind`` circuit by the C kernels, arguments checked first.
+
+    Raises:
+        CircuitArgumentError: inputs or weights that do not fit the circuit.
+        RuntimeError: the kernels are not available here; :mod:`vkd_policy.fused` (which falls back to
+            torch ops) is the entry point that always works.
+    """
+    check_arguments(kind, inputs, weights)
     if library() is None:
-        check_arguments(kind, inputs, weights)
-        if kind == "amplitude_raw" and inputs.requires_grad and torch.is_grad_enabled():
-            raise ValueError("amplitude_raw computes no input gradient: normalise the features first (circuit_inputs)")
-        return _torch_circuit(kind, inputs, weights)
+        raise RuntimeError("the C circuit kernels are not available (see the NativeFallbackWarning): call "
+                           "vkd_policy.fused.angle_circuit / amplitude_circuit, which use torch ops instead")
     return CircuitFunction.apply(kind, inputs, weights)

@@ -39,6 +39,8 @@ PARAMETERS = (
      dict(low=0.0, high=3600.0)),
     ("patience_s", 5.0, "lockstep: warn when an observation has waited this long for its answer (s)",
      dict(low=0.1, high=3600.0)),
+    ("wait_for_head_s", 10.0, "rate mode: before the first observation, wait up to this long for a head (a "
+     "subscriber of the observations that publishes actions) to be discovered (s)", dict(low=0.0, high=3600.0)),
 )
 
 
@@ -60,7 +62,11 @@ class PlayerNode(Node):
         self.mode, self.rate_hz = p["mode"], p["rate_hz"]
         self.answer_wait_s, self.patience_s = p["answer_wait_s"], p["patience_s"]
         self.pub = self.create_publisher(Image, OBS_TOPIC, OBS_QOS)
-        self.create_subscription(Joy, ACTION_TOPIC, self._on_action, ACTION_QOS)
+        self.action_sub = self.create_subscription(Joy, ACTION_TOPIC, self._on_action, ACTION_QOS)
+        # rate mode does not wait for answers, so it first waits for someone to answer: frames published
+        # before a head is discovered reach no one (the observation topic keeps only the latest)
+        self.head_deadline = time.monotonic() + p["wait_for_head_s"]
+        self.head_found = self.mode != "rate"
         self.answers: dict[int, int] = {}
         self.ours = set(int(s) for s in self.stamps)
         self.next = 0
@@ -76,6 +82,14 @@ class PlayerNode(Node):
         self.get_logger().info(f"playing {len(self.stamps)} observations from {path} ({self.mode})")
 
     def _publish_next(self) -> None:
+        if not self.head_found:
+            if self.pub.get_subscription_count() >= 1 and self.action_sub.get_publisher_count() >= 1:
+                self.head_found = True
+            elif time.monotonic() >= self.head_deadline:
+                self.head_found = True
+                self.get_logger().warning("no head discovered within wait_for_head_s: playing anyway")
+            else:
+                return
         if self.next >= len(self.stamps):
             if self.mode == "rate":
                 if self.done_at is None:

@@ -34,21 +34,45 @@ os.environ["PATH"] = f"{VENV_BIN}{os.pathsep}{os.environ['PATH']}"
 
 
 class Processes:
-    """Starts real processes for a test and makes sure none outlives it."""
+    """Starts real processes for a test and makes sure none outlives it.
 
-    def __init__(self) -> None:
+    A process's output goes to a log file, never to a pipe nobody reads (a full pipe blocks the node
+    writing to it); :meth:`output` waits for the process and returns its log.
+    """
+
+    def __init__(self, log_dir: Path) -> None:
         self.started: list[subprocess.Popen] = []
+        self.log_dir = log_dir
 
     def start(self, cmd: list[str], **kwargs) -> subprocess.Popen:
-        kwargs.setdefault("stdout", subprocess.PIPE)
-        kwargs.setdefault("stderr", subprocess.STDOUT)
+        log = None
+        if "stdout" not in kwargs:
+            log = self.log_dir / f"proc{len(self.started)}-{Path(cmd[0]).name}.log"
+            kwargs["stdout"] = open(log, "w")
+            kwargs.setdefault("stderr", subprocess.STDOUT)
+        kwargs.setdefault("stdin", subprocess.DEVNULL)
         kwargs.setdefault("text", True)
-        proc = subprocess.Popen(cmd, start_new_session=True, **kwargs)
+        try:
+            proc = subprocess.Popen(cmd, start_new_session=True, **kwargs)
+        finally:
+            if log is not None:
+                kwargs["stdout"].close()  # the child has its own descriptor
+        proc.log_path = log
         self.started.append(proc)
         return proc
 
     def python(self, code: str, *args: str, **kwargs) -> subprocess.Popen:
         return self.start([sys.executable, "-c", code, *args], **kwargs)
+
+    @staticmethod
+    def log(proc: subprocess.Popen) -> str:
+        """What ``proc`` has written so far."""
+        return proc.log_path.read_text(errors="replace") if proc.log_path else ""
+
+    def output(self, proc: subprocess.Popen, timeout: float) -> str:
+        """Wait for ``proc`` to end (``subprocess.TimeoutExpired`` after ``timeout``); its whole log."""
+        proc.wait(timeout=timeout)
+        return self.log(proc)
 
     def stop_all(self) -> None:
         for proc in self.started:
@@ -61,8 +85,8 @@ class Processes:
 
 
 @pytest.fixture
-def procs():
-    p = Processes()
+def procs(tmp_path_factory):
+    p = Processes(tmp_path_factory.mktemp("logs"))
     yield p
     p.stop_all()
 
@@ -75,3 +99,14 @@ def wait_for(predicate, timeout: float = 10.0, interval: float = 0.05, what: str
             return value
         time.sleep(interval)
     raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+
+
+#: Fixtures that start ROS 2 processes: a test using one must say so with the ``ros`` marker.
+ROS_FIXTURES = {"procs", "recorded", "bag", "client", "observer"}
+
+
+def pytest_collection_modifyitems(config, items):
+    unmarked = [item.nodeid for item in items
+                if ROS_FIXTURES & set(getattr(item, "fixturenames", ())) and item.get_closest_marker("ros") is None]
+    if unmarked:
+        raise pytest.UsageError("tests that start ROS 2 processes without @pytest.mark.ros: " + ", ".join(unmarked))

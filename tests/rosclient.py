@@ -8,7 +8,7 @@ from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.node import Node
 from sensor_msgs.msg import Image, Joy
 
-from vkd_env.topics import ACTION_QOS, ACTION_TOPIC, EPISODE_SUB_QOS, EPISODE_TOPIC, OBS_QOS, OBS_TOPIC, stamp_to_ns
+from vkd_env.topics import ACTION_QOS, ACTION_TOPIC, EPISODE_SUB_QOS, EPISODE_TOPIC, OBS_SUB_QOS, OBS_TOPIC, stamp_to_ns
 
 
 class Client:
@@ -21,7 +21,7 @@ class Client:
         self.observations: list[Image] = []
         self.episodes: list[dict] = []
         self.diagnostics: dict[str, dict] = {}
-        self.node.create_subscription(Image, OBS_TOPIC, self.observations.append, OBS_QOS)
+        self.node.create_subscription(Image, OBS_TOPIC, self.observations.append, OBS_SUB_QOS)  # keeps all
         self.node.create_subscription(DiagnosticArray, EPISODE_TOPIC, self._on_episode, EPISODE_SUB_QOS)
         self.node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, 10)
         self.actions = self.node.create_publisher(Joy, ACTION_TOPIC, ACTION_QOS)

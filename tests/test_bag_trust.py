@@ -256,10 +256,6 @@ def test_a_lying_chunk_index_is_a_dataset_error(tmp_path):
     mcap = _mcap(bag)
     buf = bytearray(mcap.read_bytes())
     # the first chunk index in the summary: make its chunk_start_offset point past the end
-    from mcap.reader import make_reader
-
-    with open(mcap, "rb") as f:
-        summary_start = make_reader(f).get_summary()  # noqa: F841 - parses
     needle = struct.pack("<Q", _chunks(bag)[0].chunk_start_offset)
     footer_at = len(buf) - 8 - 29
     summary_at = struct.unpack_from("<Q", buf, footer_at + 9)[0]

@@ -40,6 +40,7 @@ def recorded(teacher, tmp_path_factory):
     return out
 
 
+@pytest.mark.ros
 @pytest.mark.slow
 def test_recorded_bag_is_rosbag2_v9_mcap_with_provenance_and_teacher_returns(recorded, teacher):
     meta = yaml.safe_load((recorded / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
@@ -72,6 +73,7 @@ def test_recorded_bag_is_rosbag2_v9_mcap_with_provenance_and_teacher_returns(rec
     np.testing.assert_allclose(policy.features(frames).numpy(), data.features[:5], rtol=1e-5, atol=1e-5)
 
 
+@pytest.mark.ros
 @pytest.mark.slow
 def test_both_readers_and_both_libraries_agree(recorded):
     fast, slow = dataset.read_bag(recorded, "fast"), dataset.read_bag(recorded, "rosbags")
@@ -85,6 +87,7 @@ def test_both_readers_and_both_libraries_agree(recorded):
     assert counts[bf.OBS] == counts[bf.FEATURES] == len(fast.stamps)
 
 
+@pytest.mark.ros
 @pytest.mark.slow
 def test_an_existing_bag_path_is_never_overwritten(recorded, teacher):
     before = sorted((p.name, p.stat().st_size) for p in recorded.iterdir())
@@ -125,6 +128,7 @@ def _wait_steps(out: Path, minimum_bytes: int, timeout: float = 60):
     raise AssertionError("the recording did not progress")
 
 
+@pytest.mark.ros
 @pytest.mark.slow
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_signals_mid_episode_leave_a_closed_readable_bag(procs, teacher, tmp_path, sig):
@@ -134,7 +138,7 @@ def test_signals_mid_episode_leave_a_closed_readable_bag(procs, teacher, tmp_pat
     for _ in range(30):  # an impatient user: the signals keep coming while the bag is being closed
         rec.send_signal(sig)
         time.sleep(0.005)
-    log, _ = rec.communicate(timeout=30)
+    log = procs.output(rec, timeout=30)
     assert rec.returncode == 0, log
     assert (out / "metadata.yaml").is_file()
     data = dataset.load(out)
@@ -144,6 +148,7 @@ def test_signals_mid_episode_leave_a_closed_readable_bag(procs, teacher, tmp_pat
     assert counts[bf.OBS] == counts[bf.FEATURES] == counts[bf.TRANSITION] == len(data)  # only completed steps
 
 
+@pytest.mark.ros
 @pytest.mark.slow
 def test_ctrl_c_on_vkd_record_closes_the_bag_without_a_traceback(procs, teacher, tmp_path):
     out = tmp_path / "ctrl_c"
@@ -153,13 +158,14 @@ def test_ctrl_c_on_vkd_record_closes_the_bag_without_a_traceback(procs, teacher,
     for _ in range(5):  # what a terminal does: every Ctrl-C goes to the whole foreground group
         os.killpg(rec.pid, signal.SIGINT)
         time.sleep(0.05)
-    log, _ = rec.communicate(timeout=60)
+    log = procs.output(rec, timeout=60)
     assert rec.returncode == 130 and "was closed with every completed step" in log, log
     assert "Traceback" not in log, log
     data = dataset.load(out)
     assert len(data) > 64
 
 
+@pytest.mark.ros
 @pytest.mark.slow
 def test_sigkill_then_repair_keeps_all_but_the_last_block(procs, teacher, tmp_path):
     out = tmp_path / "kill"
@@ -182,6 +188,7 @@ def test_sigkill_then_repair_keeps_all_but_the_last_block(procs, teacher, tmp_pa
     assert json.loads(info.stdout)["provenance"]["teacher"] == str(teacher)
 
 
+@pytest.mark.ros
 @pytest.mark.slow
 def test_a_write_error_stops_the_recording_and_leaves_a_readable_bag(procs, teacher, tmp_path):
     out = tmp_path / "full"
@@ -191,7 +198,7 @@ def test_a_write_error_stops_the_recording_and_leaves_a_readable_bag(procs, teac
         resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
 
     rec, _ = _start_pair(procs, teacher, out, 500, preexec_fn=limit_files)
-    log, _ = rec.communicate(timeout=120)
+    log = procs.output(rec, timeout=120)
     assert rec.returncode == 1, log
     assert "write error" in log and "readable" in log
     data = dataset.load(out)
@@ -289,6 +296,7 @@ def test_agreement_on_the_committed_acrobot_sample_bag():
     assert r["steps"] == len(dataset.load(SAMPLE)) and r["agreement"] == 1.0 and r["mean_kl"] < 1e-9
 
 
+@pytest.mark.ros
 @pytest.mark.slow
 def test_agreement_of_a_student_against_the_recorded_teacher(recorded, teacher):
     out = subprocess.run([VKD, "agreement", "--bag", str(recorded), "--policy", str(teacher), "--json"],

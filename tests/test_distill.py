@@ -30,7 +30,7 @@ def bag(tmp_path_factory):
     home = make_models(tmp_path_factory.mktemp("home"), env="acrobot")
     out = tmp_path_factory.mktemp("bags") / "acro"
     teacher = home / "models/teachers/acrobot_seed0.pt"
-    done = subprocess.run([VKD, "record", "--teacher", str(teacher), "--env", "acrobot", "--episodes", "2",
+    done = subprocess.run([VKD, "record", "--teacher", str(teacher), "--env", "acrobot", "--episodes", "6",
                            "--out", str(out)], capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
     return out, teacher
@@ -44,6 +44,7 @@ def _distill(bag, out, head, seed=0, extra=()):
     return json.loads((out / "result.json").read_text())
 
 
+@pytest.mark.ros
 @pytest.mark.slow
 @pytest.mark.parametrize("head,threads", [("d8", "1"), ("angle", "1"), ("amplitude", "2")])
 def test_distill_writes_a_complete_deterministic_result(bag, tmp_path, head, threads):
@@ -70,6 +71,7 @@ def test_distill_writes_a_complete_deterministic_result(bag, tmp_path, head, thr
         assert one["losses"] == pytest.approx(a["losses"], rel=1e-4)
 
 
+@pytest.mark.ros
 @pytest.mark.slow
 def test_distill_refuses_a_teacher_that_did_not_record_the_bag(bag, tmp_path):
     path, _ = bag
@@ -77,3 +79,34 @@ def test_distill_refuses_a_teacher_that_did_not_record_the_bag(bag, tmp_path):
     done = subprocess.run([VKD, "distill", "--bag", str(path), "--head", "d8", "--teacher", str(other),
                            "--out", str(tmp_path / "x"), "--epochs", "1"], capture_output=True, text=True, timeout=300)
     assert done.returncode == 2 and "sha256 differs" in done.stderr and "Traceback" not in done.stderr
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_distillation_learns_and_best_pt_is_the_best_evaluation_s_checkpoint(bag, tmp_path):
+    """Loss falls, agreement with the recorded teacher rises from the untrained head's, and best.pt /
+    final.pt are exactly the checkpoints whose evaluations result.json reports."""
+    from vkd_policy import load_policy, make_head
+    from vkd_policy.policy import Policy
+    from vkd_train.learn.agreement import agreement
+    from vkd_train.learn.evaluation import evaluate
+
+    path, teacher = bag
+    r = _distill(path, tmp_path / "run", "d8", extra=("--epochs", "30", "--eval-every", "5", "--eval-episodes", "3"))
+    losses = r["losses"]
+    assert len(losses) == 30 and losses[-1] < 0.5 * losses[0], losses
+    torch.manual_seed(0)
+    teacher_policy = load_policy(teacher)
+    untrained = Policy(teacher_policy.encoder, make_head("d8", 3), teacher_policy.metadata)
+    before = agreement(path, untrained)["agreement"]
+    after = agreement(path, load_policy(tmp_path / "run" / "final.pt", teacher=teacher))["agreement"]
+    assert after >= 0.8 and after > before + 0.2, (before, after)
+    # selection: best is the best evaluation, and best.pt / final.pt give exactly those evaluations again
+    evals = r["evaluations"]
+    assert r["best"] == max(e["mean"] for e in evals) and r["final"] == evals[-1]["mean"]
+    best_eval = next(e for e in evals if e["epoch"] == r["best_epoch"])
+    for name, want in (("best.pt", best_eval), ("final.pt", evals[-1])):
+        policy = load_policy(tmp_path / "run" / name, teacher=teacher)
+        again = evaluate(policy.act, "acrobot", episodes=3, seed=r["config"]["eval_seed"])
+        assert again["returns"] == want["returns"], name
+    assert len({tuple(e["returns"]) for e in evals}) > 1  # the evaluations differ: the selection chose

@@ -12,6 +12,8 @@ from rosclient import Client
 from vkd_env.topics import image_to_observation, stamp_to_ns
 from vkd_env.envs import PixelEnv
 
+pytestmark = [pytest.mark.ros, pytest.mark.slow]
+
 ROS2 = str(Path(sys.executable).parent / "ros2")
 
 
@@ -23,7 +25,7 @@ def client():
 
 
 def start_env_node(procs, *params):
-    args = [ROS2, "run", "vkd_env", "env_node", "--ros-args"]
+    args = [ROS2, "run", "vkd_env", "env_node", "--ros-args", "-p", "resend_s:=60.0"]  # no resend unless asked
     for p in params:
         args += ["-p", p]
     return procs.start(args)
@@ -83,7 +85,7 @@ def test_stale_out_of_range_and_malformed_actions_are_rejected_and_counted(procs
     client.answer(second, 2)  # and it still serves
     client.spin_until(lambda: len(client.observations) == 3, what="third observation")
     node.send_signal(signal.SIGTERM)
-    out, _ = node.communicate(timeout=20)
+    out = procs.output(node, timeout=20)
     assert node.returncode == 0, out
     assert "Traceback" not in out and "rejected action (stale" in out
 

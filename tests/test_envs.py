@@ -44,7 +44,7 @@ def test_fast_renderer_is_faithful_to_gymnasium_on_2000_trajectory_states(env):
         fast = FastRenderer(env, kernels=kernels)
         frames = fast.frames(states[:2000 if kernels == "auto" else 200]).astype(int)
         diff = np.abs(frames - reference[: len(frames)])
-        assert diff.mean() <= 0.05, (kernels, diff.mean())
+        assert diff.mean() <= 0.002, (kernels, diff.mean())  # docs/environments.md: 0.0008 and 0.0010
         assert (diff > 8).mean() <= 1e-4, (kernels, (diff > 8).mean())
     # single-frame and batched calls agree
     assert np.array_equal(fast.frame(states[7]), fast.frames(states[7:8])[0])

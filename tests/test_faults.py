@@ -1,137 +1,168 @@
-"""The loop under faults, with real processes: head swaps, kills, restarts, and junk messages."""
+"""The loop under faults, with real processes: head swaps, kills, restarts, and junk messages.
+
+Every test compares whole episodes step by step (observation hash, logits, action, reward) with an
+in-process trace of the same frame-dependent policy, and reads the env's own counters of what it
+refused: ``stale`` (an action whose stamp answers no pending observation), ``duplicate`` (a second
+answer to the step just applied), ``resent`` (the pending observation published again) and the
+pause it waited. Outside the resend test ``resend_s`` is large, so no counter moves by itself.
+"""
 from __future__ import annotations
 
-import os
 import signal
 import subprocess
 import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 from sensor_msgs.msg import Image, JointState, Joy
 
 from models import make_models
-from vkd_env.topics import ACTION_QOS, EPISODE_SUB_QOS, stamp_to_ns
+from steptrace import StepTrace, assert_same_steps
+from vkd_env.topics import observation_to_image
 from vkd_policy import load_policy
-from vkd_train.learn.evaluation import evaluate
 from vkd_train.launch.ros_eval import RosLoop
+from vkd_train.learn.evaluation import trace
 
 ROS2 = str(Path(sys.executable).parent / "ros2")
+QUIET = {"resend_s": 60.0}  # no resend, hence no duplicate, unless a test asks for it
+pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
 
-class Watch:
-    """Counts what crosses the loop: actions (with the head that sent them) and transitions."""
-
-    def __init__(self, loop: RosLoop):
-        self.loop = loop
-        self.actions: list[tuple[int, str]] = []
-        self.transitions: list[tuple[int, int, int]] = []  # (stamp, episode, t)
-        loop.node.create_subscription(Joy, "/vkd/action", lambda m: self.actions.append(
-            (stamp_to_ns(m.header.stamp), m.header.frame_id)), ACTION_QOS)
-        loop.node.create_subscription(JointState, "/vkd/transition", lambda m: self.transitions.append(
-            (stamp_to_ns(m.header.stamp), int(m.position[3]), int(m.position[4]))), EPISODE_SUB_QOS)
-
-    def steps(self) -> int:
-        return len(self.transitions)
-
-    def check_no_step_lost_or_doubled(self) -> None:
-        stamps = [s for s, _, _ in self.transitions]
-        assert len(stamps) == len(set(stamps)), "a step was applied twice"
-        by_episode: dict[int, list[int]] = {}
-        for _, e, t in self.transitions:
-            by_episode.setdefault(e, []).append(t)
-        for e, ts in by_episode.items():  # the watcher may join after the loop started: from its first step on
-            assert ts == list(range(ts[0], ts[0] + len(ts))), f"episode {e}: steps {ts[:5]}... not contiguous"
+@pytest.fixture(scope="module")
+def home(tmp_path_factory):
+    return make_models(tmp_path_factory.mktemp("home"), env="acrobot", heads=("d8", "amplitude"))
 
 
-@pytest.fixture
-def home(tmp_path):
-    return make_models(tmp_path, env="acrobot", heads=("d8", "amplitude"))
+def _loop(home, monkeypatch, head="d8", seed=0, **env_params):
+    monkeypatch.setenv("VKD_HOME", str(home))
+    return RosLoop("acrobot", head, home / "models/teachers/acrobot_seed0.pt", None, seed=seed, episodes=0,
+                   attach=StepTrace, env_params=QUIET | env_params)
 
 
-def _spin_for(loop: RosLoop, seconds: float) -> None:
-    """Keep the listener spinning for a while (not ``loop.spin_until``: it stops at a killed node)."""
-    end = time.monotonic() + seconds
-    while time.monotonic() < end:
-        loop.executor.spin_once(timeout_sec=0.05)
+def _policy(home, head):
+    return load_policy(home / f"models/heads/acrobot_seed0_{head}.pt", teacher=home / "models/teachers/acrobot_seed0.pt")
 
 
-def _loop(home, head="d8", episodes=0, seed=0):
-    os.environ["VKD_HOME"] = str(home)
-    return RosLoop("acrobot", head, home / "models/teachers/acrobot_seed0.pt", None, seed=seed, episodes=episodes)
+def _env_counts(loop) -> dict:
+    """The env's newest /diagnostics counters (published at 1 Hz), as numbers."""
+    before = loop.diagnostics.get("vkd/env_node", {}).get("steps")
+    loop.spin_until(lambda: loop.diagnostics.get("vkd/env_node", {}).get("steps") != before, 10, "fresh diagnostics")
+    d = loop.diagnostics["vkd/env_node"]
+    return {k: float(d[k]) for k in ("steps", "stale", "duplicate", "resent", "pauses", "longest_pause_s", "malformed")}
 
 
-@pytest.mark.slow
-def test_head_swapped_mid_episode_loses_and_doubles_no_step(home):
-    loop = _loop(home)
-    watch = Watch(loop)
+def _complete_episodes(loop, at_least: int) -> range:
+    """Wait for ``at_least`` finished episodes the listener saw whole; the episodes to compare."""
+    first = loop.first_episode
+    loop.spin_until(lambda: len([e for e in loop.episodes if int(e["episode"]) >= first]) >= at_least, 240,
+                    f"{at_least} episodes")
+    done = sorted(int(e["episode"]) for e in loop.episodes)
+    episodes = range(first, done[-1] + 1)
+    n = sum(int(e["length"]) for e in loop.episodes if int(e["episode"]) in episodes)
+    loop.spin_until(lambda: len(loop.attached.steps(episodes)) >= n, 30, "every transition")
+    return episodes
+
+
+class Switching:
+    """In process: ``first`` answers the first ``at`` steps, then ``then`` (a head swap at step ``at``)."""
+
+    def __init__(self, first, then, at: int):
+        self.first, self.then, self.at, self.calls = first, then, at, 0
+
+    def logits(self, obs):
+        self.calls += 1
+        return (self.first if self.calls <= self.at else self.then).logits(obs)
+
+
+def test_head_swapped_mid_episode_every_step_is_the_old_head_s_then_the_new_one_s(home, monkeypatch):
+    loop = _loop(home, monkeypatch)
+    steps = lambda: loop.attached.steps(range(loop.first_episode, 10**6))  # noqa: E731
     try:
-        loop.spin_until(lambda: watch.steps() >= 100, 60, "100 steps")
+        loop.spin_until(lambda: len(steps()) >= 40, 60, "40 steps of a whole episode")
+        before = _env_counts(loop)
         setter = subprocess.Popen([ROS2, "param", "set", "/head_node", "head", "amplitude", "--timeout", "20"],
                                   env=loop.env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         loop.spin_until(lambda: setter.poll() is not None, 60, "ros2 param set")  # keep observing meanwhile
         assert setter.returncode == 0, setter.stdout.read()
-        before = watch.steps()
-        loop.spin_until(lambda: watch.steps() >= before + 100, 60, "100 more steps")
-        heads = [h for _, h in watch.actions]
-        swap = heads.index("amplitude")
-        assert set(heads[:swap]) == {"d8"} and set(heads[swap:]) == {"amplitude"}
-        t_at = {s: (e, t) for s, e, t in watch.transitions}
-        assert t_at[watch.actions[swap][0]][1] > 0  # the swap happened mid-episode
-        watch.check_no_step_lost_or_doubled()
-        loop.spin_until(lambda: "vkd/env_node" in loop.diagnostics, 5, "diagnostics")
-        assert loop.diagnostics["vkd/env_node"]["stale"] == "0"
+        swap_seen = len(steps())
+        loop.spin_until(lambda: len(steps()) >= swap_seen + 60, 60, "60 more steps")
+        episodes = _complete_episodes(loop, len({s["episode"] for s in steps()}) + 1)
+        got = loop.attached.steps(episodes)
+        counts = _env_counts(loop)
     finally:
         loop.close()
+    heads = [s["head"] for s in got]
+    swap = heads.index("amplitude")
+    assert set(heads[:swap]) == {"d8"} and set(heads[swap:]) == {"amplitude"}
+    assert got[swap]["t"] > 0  # the swap happened mid-episode
+    want = trace(Switching(_policy(home, "d8"), _policy(home, "amplitude"), swap), "acrobot", len(episodes),
+                 seed=0, first=episodes.start)
+    assert_same_steps(got, want)  # not one step lost, doubled, or answered by the other head
+    assert [counts[k] - before[k] for k in ("stale", "duplicate", "resent")] == [0, 0, 0]
 
 
-@pytest.mark.slow
-def test_head_node_killed_and_restarted_the_env_waits_and_continues(home):
-    loop = _loop(home)
-    watch = Watch(loop)
+def test_head_node_killed_and_restarted_the_env_waits_reports_the_pause_and_continues(home, monkeypatch):
+    loop = _loop(home, monkeypatch, resend_s=0.5)
+    arrivals: list[float] = []
+    # when each step arrives here: the pause as this listener saw it
+    loop.node.create_subscription(JointState, "/vkd/transition", lambda m: arrivals.append(time.monotonic()), 1000)
+    steps = lambda: loop.attached.steps(range(loop.first_episode, 10**6))  # noqa: E731
     try:
-        loop.spin_until(lambda: watch.steps() >= 50, 60, "50 steps")
+        loop.spin_until(lambda: len(steps()) >= 30, 60, "30 steps of a whole episode")
+        before = _env_counts(loop)
         loop.kill(loop.head, signal.SIGKILL)  # the node itself, not only `ros2 run`
         loop.head.wait(timeout=10)
-        _spin_for(loop, 0.5)  # an action already on the wire may still land
-        frozen = watch.steps()
-        _spin_for(loop, 2.0)
-        assert watch.steps() == frozen, "the env advanced without a policy"
+        killed_at = time.monotonic()
+        deadline = killed_at + 3.0
+        while time.monotonic() < deadline:
+            loop.executor.spin_once(timeout_sec=0.05)
+        frozen = len(loop.attached.transitions)
+        last_before = max(t for t in arrivals if t <= killed_at + 0.5)  # an action already on the wire may land
+        assert not [t for t in arrivals if t > killed_at + 0.5], "the env advanced without a policy"
         loop.head = loop.start_head()
-        loop.spin_until(lambda: watch.steps() >= frozen + 50, 90, "50 steps after the restart")
-        watch.check_no_step_lost_or_doubled()
-        # the policy was away > 2.5 s: the env reports a pause at least that long (its start-up wait is shorter)
-        loop.spin_until(lambda: float(loop.diagnostics.get("vkd/env_node", {}).get("longest_pause_s", 0)) >= 2.5, 10,
-                        "a pause report of the head's absence")
-        assert int(loop.diagnostics["vkd/env_node"]["pauses"]) >= 1
+        loop.spin_until(lambda: len(loop.attached.transitions) >= frozen + 30, 90, "30 steps after the restart")
+        absence = min(t for t in arrivals if t > killed_at + 0.5) - last_before
+        episodes = _complete_episodes(loop, len({s["episode"] for s in steps()}) + 1)
+        got = loop.attached.steps(episodes)
+        after = _env_counts(loop)
     finally:
         loop.close()
+    # the pause itself: one more pause, at least as long as the head was away (less the two hops)
+    assert after["pauses"] >= before["pauses"] + 1
+    assert after["longest_pause_s"] >= max(before["longest_pause_s"], absence - 0.5) > 2.5, (before, after, absence)
+    # the pending observation went out again every resend_s while nobody answered
+    assert after["resent"] - before["resent"] >= int(absence / 0.5) - 2
+    # copies the restarted head answered twice are counted, and never applied: every stale answer was one
+    assert after["stale"] - before["stale"] == after["duplicate"] - before["duplicate"] <= (
+        after["resent"] - before["resent"])
+    assert_same_steps(got, trace(_policy(home, "d8"), "acrobot", len(episodes), seed=0, first=episodes.start))
 
 
-@pytest.mark.slow
-def test_env_node_restarted_head_node_keeps_serving(home):
-    loop = _loop(home)
-    watch = Watch(loop)
+def test_env_node_restarted_head_node_keeps_serving(home, monkeypatch):
+    loop = _loop(home, monkeypatch)
     try:
-        loop.spin_until(lambda: watch.steps() >= 30, 60, "30 steps")
+        loop.spin_until(lambda: len(loop.attached.transitions) >= 30, 60, "30 steps")
         loop.env_proc.send_signal(signal.SIGINT)
         assert loop.env_proc.wait(timeout=20) == 0
-        served = len(watch.actions)
+        served = sum(len(a) for a in loop.attached.actions.values())
         loop.env_proc = loop.start_env()
-        loop.spin_until(lambda: len(watch.actions) >= served + 30, 90, "actions for the new env_node")
+        loop.spin_until(lambda: sum(len(a) for a in loop.attached.actions.values()) >= served + 30, 90,
+                        "actions for the new env_node")
         assert loop.head.poll() is None
+        counts = _env_counts(loop)
     finally:
         loop.close()
+    assert counts["stale"] == 0  # the new env never saw an answer to the old one's observations
 
 
-@pytest.mark.slow
-def test_1000_malformed_messages_change_nothing(home):
-    loop = _loop(home, episodes=0, seed=7)
+def test_1000_malformed_messages_and_foreign_frames_change_no_step(home, monkeypatch):
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+
+    loop = _loop(home, monkeypatch, seed=7)
     try:
-        from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
-
-        deep = dict(depth=1000, reliability=ReliabilityPolicy.RELIABLE)  # the injector itself must not drop any
+        deep = dict(depth=2000, reliability=ReliabilityPolicy.RELIABLE)  # the injector itself must not drop any
         junk_obs = loop.node.create_publisher(Image, "/vkd/observation",
                                               QoSProfile(**deep, durability=DurabilityPolicy.TRANSIENT_LOCAL))
         junk_act = loop.node.create_publisher(Joy, "/vkd/action", QoSProfile(**deep))
@@ -139,28 +170,38 @@ def test_1000_malformed_messages_change_nothing(home):
         # a volatile writer's messages before discovery completes reach no one: wait for both readers
         loop.spin_until(lambda: junk_obs.get_subscription_count() >= 1 and junk_act.get_subscription_count() >= 1,
                         30, "the nodes to discover the injector")
+        loop.spin_until(lambda: len(loop.attached.steps(range(loop.first_episode, 10**6))) >= 10, 60, "a whole episode under way")
+        before = _env_counts(loop)
+        rng = np.random.default_rng(0)
         for k in range(1000):
-            img = Image(encoding="rgb8", height=84, width=84, step=252, data=bytes(10))
-            junk_obs.publish(img)
+            junk_obs.publish(Image(encoding="rgb8", height=84, width=84, step=252, data=bytes(10)))
             bad = Joy()
             bad.buttons = [] if k % 2 else [1, 2]
             junk_act.publish(bad)
+            if k % 10 == 0:  # a foreign, well-formed frame: the head answers it, the env refuses the answer
+                frame = rng.integers(0, 256, (4, 84, 84), dtype=np.uint8)
+                junk_obs.publish(observation_to_image(frame, 10**9 + k, "foreign/0/0"))
+                stale = Joy()
+                stale.header.stamp.sec, stale.buttons = 1 + k, [0]  # answers no observation of the env
+                junk_act.publish(stale)
             loop.executor.spin_once(timeout_sec=0.002)  # paced: an unpaced burst is lost by any KEEP_LAST reader
 
         def counts():
             return (loop.diagnostics.get("vkd/head_node", {}).get("malformed"),
-                    loop.diagnostics.get("vkd/env_node", {}).get("malformed"))
+                    loop.diagnostics.get("vkd/env_node", {}).get("malformed"),
+                    loop.diagnostics.get("vkd/env_node", {}).get("stale"))
 
-        try:
-            loop.spin_until(lambda: counts() == ("1000", "1000"), 30, "both nodes to count 1000 malformed messages")
+        try:  # 100 foreign frames answered + 100 stale actions
+            loop.spin_until(lambda: counts() == ("1000", "1000", str(int(before["stale"]) + 200)), 30,
+                            "the nodes to count what they refused")
         except Exception as error:
-            raise AssertionError(f"malformed counts (head, env) = {counts()}") from error
-        # every episode that overlapped the junk, plus one, must be exactly what it is without junk
-        compare = len(loop.episodes) + 1
-        loop.spin_until(lambda: len(loop.episodes) >= compare, 120, f"{compare} episodes")
+            raise AssertionError(f"(head malformed, env malformed, env stale) = {counts()}") from error
+        # every episode that overlapped the junk, plus one, is step for step what it is without junk
+        episodes = _complete_episodes(loop, len(loop.episodes) + 1)
         assert loop.env_proc.poll() is None and loop.head.poll() is None
-        returns = [float(e["return"]) for e in sorted(loop.episodes, key=lambda e: int(e["episode"]))][:compare]
+        got = loop.attached.steps(episodes)
+        final = _env_counts(loop)
     finally:
         loop.close()
-    policy = load_policy(home / "models/heads/acrobot_seed0_d8.pt", teacher=home / "models/teachers/acrobot_seed0.pt")
-    assert returns == evaluate(policy.act, "acrobot", episodes=compare, seed=7)["returns"]
+    assert final["duplicate"] - before["duplicate"] == 0 and final["stale"] - before["stale"] == 200
+    assert_same_steps(got, trace(_policy(home, "d8"), "acrobot", len(episodes), seed=7, first=episodes.start))

@@ -10,12 +10,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import Image, Joy
 
 from models import make_models
 from rosclient import Client
-from vkd_env.topics import ACTION_QOS, OBS_QOS, observation_to_image, stamp_to_ns
+from vkd_env.topics import ACTION_QOS, observation_to_image, stamp_to_ns
 from vkd_policy import load_policy
+
+pytestmark = [pytest.mark.ros]
 
 ROS2 = str(Path(sys.executable).parent / "ros2")
 
@@ -25,7 +28,9 @@ class HeadClient(Client):
 
     def __init__(self):
         super().__init__("vkd_test_head_client")
-        self.obs_pub = self.node.create_publisher(Image, "/vkd/observation", OBS_QOS)
+        # deep enough for every burst a test sends (the env's own writer keeps one: it sends one at a time)
+        self.obs_pub = self.node.create_publisher(Image, "/vkd/observation", QoSProfile(
+            depth=100, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL))
         self.answers: list[Joy] = []
         self.node.create_subscription(Joy, "/vkd/action", self.answers.append, ACTION_QOS)
 
@@ -103,7 +108,6 @@ def test_malformed_observations_are_counted_and_get_no_action(procs, home):
         bad_length.data = bad_length.data[:100]
         for msg in (bad_encoding, bad_size, bad_length, bad_encoding):
             client.obs_pub.publish(msg)
-            client.spin(0.2)
         client.spin_until(lambda: diag.get("vkd/head_node", {}).get("malformed") == "4", timeout=10, what="malformed counts")
         d = diag["vkd/head_node"]
         assert (d["malformed_encoding"], d["malformed_size"], d["malformed_data_length"]) == ("2", "1", "1")

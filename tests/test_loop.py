@@ -15,17 +15,16 @@ from vkd_train.launch.ros_eval import RosLoop
 from vkd_train.learn.evaluation import trace
 
 
-def ros_trace(env, head, teacher, ckpt, episodes: range, seed):
-    """Steps of ``episodes`` over ROS. Episode 0 is not among them: its first action can go out
-    before this listener has discovered the head that sends it (DDS volatile writers do not resend)."""
-    assert episodes.start >= 1
-    loop = RosLoop(env, head, teacher, ckpt, seed=seed, episodes=episodes.stop, attach=StepTrace)
+def ros_trace(env, head, teacher, ckpt, n: int, seed):
+    """The first ``n`` whole episodes over ROS that the listener saw from their first step on."""
+    loop = RosLoop(env, head, teacher, ckpt, seed=seed, episodes=0, attach=StepTrace, env_params={"resend_s": 60.0})
+    episodes = range(loop.first_episode, loop.first_episode + n)
     try:
-        loop.spin_until(lambda: len(loop.episodes) >= episodes.stop, 300, f"{episodes.stop} episodes")
+        loop.spin_until(lambda: {int(e["episode"]) for e in loop.episodes} >= set(episodes), 300, f"episodes {episodes}")
         lengths = {int(e["episode"]): int(e["length"]) for e in loop.episodes}
-        n = sum(lengths[k] for k in episodes)
-        loop.spin_until(lambda: len(loop.attached.steps(episodes)) >= n, 30, "every transition")
-        return loop.attached.steps(episodes), loop.episodes
+        total = sum(lengths[k] for k in episodes)
+        loop.spin_until(lambda: len(loop.attached.steps(episodes)) >= total, 30, "every transition")
+        return episodes, loop.attached.steps(episodes), loop.episodes
     finally:
         loop.close()
 
@@ -38,8 +37,7 @@ def test_every_step_over_ros_equals_in_process(tmp_path, env, head):
     home = make_models(tmp_path, env=env, heads=() if head == "teacher" else (head,))
     teacher = home / f"models/teachers/{env}_seed0.pt"
     ckpt = None if head == "teacher" else home / f"models/heads/{env}_seed0_{head}.pt"
-    episodes = range(1, 3 if env == "cartpole" else 4)
-    got, results = ros_trace(env, head, teacher, ckpt, episodes, seed=11)
+    episodes, got, results = ros_trace(env, head, teacher, ckpt, 2 if env == "cartpole" else 3, seed=11)
     policy = load_policy(ckpt or teacher, teacher=teacher if ckpt else None)
     want = trace(policy, env, len(episodes), seed=11, first=episodes.start)
     assert min(action_shares(want, N_ACTIONS[env])) >= 0.1  # the comparison can see a wrong frame

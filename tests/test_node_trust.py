@@ -22,7 +22,7 @@ from sensor_msgs.msg import Image, Joy
 from conftest import wait_for
 from models import ENV_IDS, make_models
 from rosclient import Client
-from vkd_env.topics import ACTION_QOS, OBS_QOS, observation_to_image, stamp_to_ns
+from vkd_env.topics import ACTION_QOS, OBS_QOS, observation_to_image
 from vkd_policy import make_head
 from vkd_policy.encoder import state_sha256
 from vkd_policy.policy import save_head

@@ -8,6 +8,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from conftest import wait_for
 
 GET_PARAM = r"""
@@ -27,16 +29,18 @@ def _ros2() -> str:
     return str(Path(sys.executable).parent / "ros2")
 
 
+@pytest.mark.ros
+@pytest.mark.slow
 def test_head_node_parameter_is_readable_from_another_process(procs, tmp_path):
     # an empty VKD_HOME: no checkpoints, so the node must start unconfigured and say what is missing
     env = dict(os.environ, VKD_HOME=str(tmp_path))
     node = procs.start([_ros2(), "run", "vkd_policy", "head_node", "--ros-args", "-p", "head:=angle"], env=env)
     reader = procs.python(GET_PARAM, "head")
-    out, _ = reader.communicate(timeout=60)
+    out = procs.output(reader, timeout=60)
     assert "VALUE angle" in out, out
     assert node.poll() is None, "head_node must keep running while unconfigured"
     node.send_signal(signal.SIGINT)
-    log, _ = node.communicate(timeout=20)
+    log = procs.output(node, timeout=20)
     assert node.returncode == 0, log
     assert "missing teacher checkpoint" in log  # it says what is missing and how to get it
     assert "vkd teacher" in log
@@ -62,6 +66,7 @@ def test_ros2_run_passes_arguments_and_returns_the_exit_code(tmp_path):
     assert "ARGS ['a', '--ros-args', '-p', 'x:=1']" in done.stdout
 
 
+@pytest.mark.ros
 def test_ros2_run_forwards_sigterm_to_the_child(tmp_path, procs):
     marker = tmp_path / "got_sigterm"
     env = _fake_prefix(tmp_path, (
@@ -69,7 +74,7 @@ def test_ros2_run_forwards_sigterm_to_the_child(tmp_path, procs):
         f"def h(*_):\n    open({str(marker)!r}, 'w').write('yes'); sys.exit(5)\n"
         "signal.signal(signal.SIGTERM, h)\nprint('READY', flush=True)\ntime.sleep(60)\n"))
     proc = procs.start([_ros2(), "run", "fakepkg", "tool"], env=env)
-    assert proc.stdout.readline().strip() == "READY"
+    wait_for(lambda: "READY" in procs.log(proc), 20, what="the tool to start")
     proc.send_signal(signal.SIGTERM)
     assert proc.wait(timeout=20) == 5
     assert marker.read_text() == "yes"
@@ -90,6 +95,8 @@ def test_other_verbs_say_what_to_use_instead():
     assert "Traceback" not in done.stderr
 
 
+@pytest.mark.ros
+@pytest.mark.slow
 def test_ros2_param_set_is_refused_with_reason_for_invalid_head(procs, tmp_path):
     node = procs.start([_ros2(), "run", "vkd_policy", "head_node", "--ros-args", "-p", "head:=d8"],
                        env=dict(os.environ, VKD_HOME=str(tmp_path)))

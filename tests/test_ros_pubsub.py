@@ -3,6 +3,10 @@ from __future__ import annotations
 
 import json
 
+import pytest
+
+pytestmark = [pytest.mark.ros]
+
 PUBLISHER = r"""
 import sys, time, rclpy
 from rclpy.qos import QoSProfile, ReliabilityPolicy, HistoryPolicy
@@ -40,7 +44,7 @@ print(json.dumps(got))
 def test_messages_cross_between_two_processes(procs):
     sub = procs.python(SUBSCRIBER)
     pub = procs.python(PUBLISHER)
-    out, _ = sub.communicate(timeout=60)
+    out = procs.output(sub, timeout=60)
     pub.wait(timeout=30)
     received = json.loads(out.strip().splitlines()[-1])
     assert received == [f"msg {i}" for i in range(50)]

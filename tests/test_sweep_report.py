@@ -11,6 +11,8 @@ import yaml
 
 from models import make_models
 
+pytestmark = [pytest.mark.ros]
+
 VKD = str(Path(sys.executable).parent / "vkd")
 
 

@@ -8,6 +8,7 @@ and seeds it gives the same episode returns as :func:`vkd_train.learn.evaluation
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -24,9 +25,13 @@ class RosLoop:
 
     def __init__(self, env: str, head: str, teacher: str | Path, head_checkpoint: str | Path | None = None,
                  seed: int = 0, episodes: int = 0, domain: int | None = None, backend: str = "fused",
-                 attach=None):
+                 attach=None, env_params: dict | None = None):
         """``attach(node)``, if given, is called with the listener node before any process starts (to add
-        subscriptions of one's own, e.g. a per-step trace); its result is kept as ``self.attached``."""
+        subscriptions of one's own, e.g. a per-step trace); its result is kept as ``self.attached``. With
+        a listener attached, the loop restarts the episode (``/vkd/reset``) once the listener has matched
+        the head as well, so every step from ``self.first_episode`` on is seen whole (a DDS volatile
+        writer does not resend to a reader that matched late, and an episode can end before discovery does).
+        ``env_params`` are more ``env_node`` parameters (e.g. ``{"resend_s": 30.0}``)."""
         import rclpy
         from diagnostic_msgs.msg import DiagnosticArray
         from rclpy.node import Node
@@ -44,7 +49,8 @@ class RosLoop:
             head_args += ["-p", f"head_checkpoint:={head_checkpoint}"]
         self.head_cmd = [ros2_command(), "run", "vkd_policy", "head_node", "--ros-args", *head_args]
         self.env_cmd = [ros2_command(), "run", "vkd_env", "env_node", "--ros-args", "-p", f"env:={env}",
-                        "-p", f"seed:={seed}", "-p", f"episodes:={episodes}"]
+                        "-p", f"seed:={seed}", "-p", f"episodes:={episodes}",
+                        *[a for k, v in (env_params or {}).items() for a in ("-p", f"{k}:={v}")]]
         self.context = rclpy.Context()
         rclpy.init(context=self.context, domain_id=self.domain)
         self.node = Node("vkd_ros_eval", context=self.context)
@@ -70,6 +76,35 @@ class RosLoop:
             self.close()
             raise
         self.head = self.start_head()
+        self.first_episode = 0
+        if attach is not None:
+            to_head = [s for s in self.node.subscriptions if s.topic_name.endswith("/action")]
+            try:
+                self.spin_until(lambda: all(s.get_publisher_count() >= 1 for s in to_head), 60,
+                                "the listeners to match the head_node")
+                self.first_episode = self.restart_episode()
+            except BaseException:
+                self.close()
+                raise
+
+    def restart_episode(self, timeout: float = 30.0) -> int:
+        """Abandon the env's episode in progress (``/vkd/reset``); the number of the episode it started."""
+        from std_srvs.srv import Trigger
+
+        from vkd_env.topics import RESET_SERVICE
+
+        client = self.node.create_client(Trigger, RESET_SERVICE)
+        try:
+            self.spin_until(lambda: client.service_is_ready(), timeout, "the env's reset service")
+            future = client.call_async(Trigger.Request())
+            self.spin_until(future.done, timeout, "the env to restart its episode")
+            reply = future.result()
+        finally:
+            self.node.destroy_client(client)
+        started = re.match(r"episode (\d+) started", reply.message) if reply.success else None
+        if started is None:
+            raise VkdError(f"env_node refused to restart its episode: {reply.message}\n{self.state()}")
+        return int(started.group(1))
 
     def _start(self, name: str, cmd: list[str]) -> subprocess.Popen:
         with open(self.log_dir / f"{name}.log", "a") as log:

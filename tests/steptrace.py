@@ -21,7 +21,7 @@ class StepTrace:
     def __init__(self, node, prefix: str = "/vkd"):
         self.observations: dict[int, list[str]] = {}  # stamp -> hashes of every copy published
         self.actions: dict[int, list[tuple[str, list[float], list[int]]]] = {}  # stamp -> (head, logits, buttons)
-        self.transitions: list[tuple[int, int, int, float]] = []  # (stamp, episode, t, reward) in arrival order
+        self.transitions: list[tuple[int, int, int, float, int]] = []  # (stamp, episode, t, reward, applied action)
         node.create_subscription(Image, f"{prefix}/observation", self._on_obs, OBS_SUB_QOS)
         node.create_subscription(Joy, f"{prefix}/action", self._on_action, ACTION_QOS)
         node.create_subscription(JointState, f"{prefix}/transition", self._on_transition, EPISODE_SUB_QOS)
@@ -39,12 +39,12 @@ class StepTrace:
 
     def _on_transition(self, msg: JointState) -> None:
         self.transitions.append((stamp_to_ns(msg.header.stamp), int(msg.position[3]), int(msg.position[4]),
-                                 float(msg.position[0])))
+                                 float(msg.position[0]), int(msg.velocity[0])))
 
     def steps(self, episodes: range | None = None) -> list[dict]:
         """One record per applied step of ``episodes`` (default all), in the order the env applied them."""
         out = []
-        for stamp, episode, t, reward in self.transitions:
+        for stamp, episode, t, reward, applied in self.transitions:
             if episodes is not None and episode not in episodes:
                 continue
             hashes = [h for h in self.observations.get(stamp, []) if h != "malformed"]
@@ -54,18 +54,30 @@ class StepTrace:
                         "obs_copies": sorted(set(hashes)),
                         "logits": answers[0][1] if answers else None,
                         "action": answers[0][2][0] if answers else None,
+                        "applied": applied,
                         "head": answers[0][0] if answers else None})
         return out
 
 
-def assert_same_steps(got: list[dict], want: list[dict], logits_atol: float = 1e-5, what: str = "over ROS") -> None:
-    """Every step equal: same (episode, t), observation hash, action and logits (to ``logits_atol``)."""
+def assert_same_steps(got: list[dict], want: list[dict], logits_atol: float = 1e-5, what: str = "over ROS",
+                      unseen: int = 0) -> None:
+    """Every step equal: same (episode, t), observation hash, action and logits (to ``logits_atol``), and
+    the action the env applied is the one answered.
+
+    ``unseen``: how many steps may lack the answer as this listener saw it (a head restarted mid-run can
+    answer before the listener has discovered it); for those the action the env applied must still be
+    the in-process one, and only the logits go unchecked."""
     assert len(got) == len(want), f"{what}: {len(got)} steps, in process {len(want)}"
     for k, (g, w) in enumerate(zip(got, want)):
         where = f"{what}: step {k} (episode {w['episode']}, t {w['t']})"
         assert (g["episode"], g["t"]) == (w["episode"], w["t"]), f"{where}: got episode {g['episode']}, t {g['t']}"
         assert g["obs_sha256"] == w["obs_sha256"], f"{where}: the observation differs"
         assert len(g.get("obs_copies", [g["obs_sha256"]])) <= 1, f"{where}: copies of one stamp differ"
+        if "applied" in g:
+            assert g["applied"] == w["action"], f"{where}: the env applied {g['applied']}, in process {w['action']}"
+        if g["action"] is None and unseen > 0:
+            unseen -= 1
+            continue
         assert g["action"] == w["action"], f"{where}: action {g['action']}, in process {w['action']}"
         assert g["logits"] is not None and np.allclose(g["logits"], w["logits"], rtol=0, atol=logits_atol), (
             f"{where}: logits {g['logits']} vs {w['logits']}")

@@ -46,12 +46,32 @@ def module_files(root: Path = SRC) -> dict[str, Path]:
     return found
 
 
+#: Calls that import the module their first argument names (``_target("pkg.mod:func")`` is the CLI's).
+IMPORT_CALLS = {"import_module", "__import__", "_target"}
+
+
+def _named_module(arg: ast.expr) -> str | None:
+    """The module a string argument names: ``"a.b"``, ``"a.b:func"``, or an f-string starting ``"a.b:"``."""
+    if isinstance(arg, ast.Constant) and isinstance(arg.value, str):
+        return arg.value.split(":")[0]
+    if isinstance(arg, ast.JoinedStr) and arg.values and isinstance(arg.values[0], ast.Constant):
+        head = str(arg.values[0].value)
+        return head.split(":")[0] if ":" in head else None
+    return None
+
+
 def imports_of(name: str, path: Path, modules: dict[str, Path]) -> set[str]:
-    """The project modules that ``name`` imports anywhere in its body (lazy imports count too)."""
+    """The project modules that ``name`` imports anywhere in its body: import statements (lazy ones
+    too) and calls that import by name (``importlib.import_module("...")``, ``__import__``, the CLI's
+    ``_target("module:function")``)."""
     is_pkg = path.name == "__init__.py"
     out = set()
     for node in ast.walk(ast.parse(path.read_text(), str(path))):
-        if isinstance(node, ast.Import):
+        if isinstance(node, ast.Call) and node.args:
+            func = node.func.attr if isinstance(node.func, ast.Attribute) else getattr(node.func, "id", None)
+            target = _named_module(node.args[0]) if func in IMPORT_CALLS else None
+            targets = [target] if target else []
+        elif isinstance(node, ast.Import):
             targets = [a.name for a in node.names]
         elif isinstance(node, ast.ImportFrom):
             base = node.module or ""
@@ -123,10 +143,14 @@ def test_the_import_walker_sees_lazy_relative_and_from_imports(tmp_path):
     (pkg / "__init__.py").write_text("from vkd_env.a import x\n")
     (pkg / "a.py").write_text("def f():\n    from . import b\n")
     (pkg / "b.py").write_text("import vkd_env.a\n")
+    (pkg / "c.py").write_text("import importlib\nimportlib.import_module('vkd_env.a')\n__import__('vkd_env.b')\n"
+                              "_target(f'vkd_env.errors:{x}')\n")
+    (pkg / "errors.py").write_text("")
     for other in PACKAGES[1:]:
         (tmp_path / other / other).mkdir(parents=True)
     graph = import_graph(tmp_path)
     assert graph["vkd_env.a"] == {"vkd_env.b"} and graph["vkd_env.b"] == {"vkd_env.a"}
+    assert graph["vkd_env.c"] == {"vkd_env.a", "vkd_env.b", "vkd_env.errors"}
     assert cycles(graph) == [["vkd_env.a", "vkd_env.b"]]
 
 

@@ -137,7 +137,9 @@ def test_head_node_killed_and_restarted_the_env_waits_reports_the_pause_and_cont
     # copies the restarted head answered twice are counted, and never applied: every stale answer was one
     assert after["stale"] - before["stale"] == after["duplicate"] - before["duplicate"] <= (
         after["resent"] - before["resent"])
-    assert_same_steps(got, trace(_policy(home, "d8"), "acrobot", len(episodes), seed=0, first=episodes.start))
+    # the restarted head may answer the pending observation before this listener has discovered it
+    assert_same_steps(got, trace(_policy(home, "d8"), "acrobot", len(episodes), seed=0, first=episodes.start),
+                      unseen=1)
 
 
 def test_env_node_restarted_head_node_keeps_serving(home, monkeypatch):

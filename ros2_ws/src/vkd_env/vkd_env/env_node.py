@@ -15,7 +15,8 @@ Topic contract (names and QoS in :mod:`vkd_env.topics`; ``docs/topics.md`` has t
   Reliable, volatile, keep all.
 * ``/vkd/transition`` (``sensor_msgs/JointState``, published): what one step's action led to,
   stamped with that step's (the answered observation's) stamp: ``name`` = [reward, terminated,
-  truncated, episode, t], ``position`` = their values (t counts from 0 within the episode).
+  truncated, episode, t], ``position`` = their values (t counts from 0 within the episode),
+  ``velocity`` = [the action applied].
   Reliable, depth 1000.
 * ``/vkd/episode`` (``diagnostic_msgs/DiagnosticArray``, published): one status per
   finished episode with keys return, length, terminated, truncated, seed, episode;
@@ -147,7 +148,8 @@ class EnvNode(Node):
         obs, reward, terminated, truncated, _ = self.env.step(action)
         truncated = truncated or self.t + 1 >= MAX_STEPS
         tr = JointState(name=TRANSITION_FIELDS,
-                        position=[float(reward), float(terminated), float(truncated), float(self.episode), float(self.t)])
+                        position=[float(reward), float(terminated), float(truncated), float(self.episode), float(self.t)],
+                        velocity=[float(action)])  # the action applied: a monitor needs no second topic
         tr.header.stamp = ns_to_stamp(step_stamp)
         self.transition_pub.publish(tr)
         self.t += 1

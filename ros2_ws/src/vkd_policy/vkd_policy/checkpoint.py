@@ -117,6 +117,10 @@ def _check_zip(path: Path) -> None:
 
     try:
         with zipfile.ZipFile(path) as archive:
+            packed = [i.filename for i in archive.infolist() if i.compress_type != zipfile.ZIP_STORED]
+            if packed:  # torch stores its members; a compressed one could inflate to anything (a zip bomb)
+                raise VkdError(f"{path} is not a checkpoint vkd or torch wrote: member {packed[0]!r} is compressed "
+                               "(torch stores members uncompressed)", FIX)
             bad = archive.testzip()
     except (zipfile.BadZipFile, zipfile.LargeZipFile, OSError, ValueError, EOFError, RuntimeError, NotImplementedError,
             OverflowError, KeyError, IndexError, TypeError, UnicodeDecodeError, struct.error) as error:

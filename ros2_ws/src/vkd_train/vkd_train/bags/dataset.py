@@ -101,6 +101,9 @@ def _mcap_file(path: Path) -> Path:
     files = sorted(path.glob("*.mcap")) if path.is_dir() else []
     if not files:
         raise DatasetError(f"{path} is not a bag (no .mcap file)", "pass a bag directory written by `vkd record`")
+    if len(files) > 1:  # a KD bag is one file; reading one of several would silently drop the rest
+        raise DatasetError(f"{path} holds {len(files)} .mcap files ({', '.join(f.name for f in files[:4])}); a KD bag "
+                           "has exactly one", "move the extra files out (a repaired bag's original is kept as .orig)")
     return files[0]
 
 
@@ -124,6 +127,10 @@ MIN_CHUNK_RECORD = RECORD.size + CHUNK.size + U32.size + U64.size
 #: The most bytes one chunk may decompress to (and the largest record read into memory), whatever
 #: the file declares: a chunk that claims more is refused, never inflated.
 MAX_CHUNK_BYTES = 256 * 1024 * 1024
+#: The most bytes all chunks of one file read together may decompress to, as a multiple of the file's
+#: size (plus one chunk ceiling): a real KD bag inflates ~20x (frames ~86x, features ~1.8x), so a file
+#: of small chunks that each declare a large size is refused before memory runs out.
+MAX_INFLATE_RATIO = 200
 COMPRESSIONS = ("", "zstd", "lz4")
 
 
@@ -478,9 +485,14 @@ def _read_fast(path: Path, wanted=(bf.FEATURES, bf.ACTION, bf.TRANSITION)) -> di
         file_size = os.fstat(f.fileno()).st_size
         summary = _summary(path, f, file_size)
         channels = {cid: ch.topic for cid, ch in summary.channels.items() if ch.topic in wanted}
+        budget = MAX_INFLATE_RATIO * file_size + MAX_CHUNK_BYTES
         for ci in summary.chunk_indexes:
             if ci.message_index_offsets and not any(cid in channels for cid in ci.message_index_offsets):
                 continue  # an image chunk (by its message indexes): never decompressed
+            if base + ci.uncompressed_size > budget:
+                raise _fault(path, label, f"chunk at file offset {ci.chunk_start_offset}",
+                             f"its chunks declare more than {budget} decompressed bytes in all, over "
+                             f"{MAX_INFLATE_RATIO}x the {file_size}-byte file (MAX_INFLATE_RATIO): a decompression bomb")
             data = _chunk_data(path, f, file_size, ci, label)
             where = f"chunk at file offset {ci.chunk_start_offset}"
             k = len(chunk_at)
@@ -632,6 +644,13 @@ def read_bag(path: str | Path, reader: str = "fast") -> BagArrays:
     if not path.exists():
         raise DatasetError(f"{path} does not exist", "pass the bag directory given to `vkd record --out`")
     bag = _decode_fast(path, _read_fast(path)) if reader == "fast" else _read_rosbags(path)
+    for name, topic, values in (("features", bf.FEATURES, bag.features), ("logits", bf.ACTION, bag.logits),
+                                ("rewards", bf.TRANSITION, bag.transitions[:, :3])):
+        finite = np.isfinite(values).all(axis=1)
+        if not finite.all():  # a NaN target trains a NaN head that still "succeeds": refuse it here
+            k = int(np.flatnonzero(~finite)[0])
+            raise DatasetError(f"{path}: {topic}: {name} of the step stamped {int(bag.stamps[k])} are not finite "
+                               f"({int((~finite).sum())} steps)", "re-record the bag with a teacher that gives finite outputs")
     h = hashlib.sha256()
     for a in (bag.stamps, bag.features, bag.logits, bag.actions, bag.transitions):
         h.update(np.ascontiguousarray(a).tobytes())

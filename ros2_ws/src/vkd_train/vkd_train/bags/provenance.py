@@ -10,7 +10,6 @@ import time
 from importlib import metadata as importlib_metadata
 from pathlib import Path
 
-import yaml
 
 from vkd_env.envs import ENV_IDS
 
@@ -62,5 +61,7 @@ def build(teacher: Path, env: str, seed: int, episodes: int, renderer: str = "fa
 def read(path: str | Path) -> dict:
     """What a finished bag's metadata.yaml records of its making (``custom_data``: teacher and its
     sha256, env id, seeds, versions...); {} if nothing."""
-    meta = yaml.safe_load((Path(path) / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    from vkd_train.bags.metadata import read_metadata
+
+    meta = read_metadata(Path(path))
     return meta.get("custom_data") or {}

@@ -40,7 +40,7 @@ from vkd_env.errors import VkdError
 from vkd_train.bags.dataset import (MAGIC, MAX_CHUNK_BYTES, MESSAGE, OP_ATTACHMENT, OP_CHANNEL, OP_CHUNK,
                                     OP_DATA_END, OP_FOOTER, OP_HEADER, OP_MESSAGE, OP_METADATA, OP_MINDEX, OP_SCHEMA,
                                     RECORD, U16, U32, DatasetError, decompress_chunk, parse_chunk, scan_records)
-from vkd_train.bags.metadata import flat_provenance, rosbag2_metadata, write_metadata_yaml
+from vkd_train.bags.metadata import flat_provenance, read_metadata, rosbag2_metadata, write_metadata_yaml
 
 #: records of the data section that are copied as they are (the summary section is rebuilt)
 KEPT = (OP_HEADER, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_ATTACHMENT, OP_METADATA)
@@ -376,6 +376,9 @@ def repair(path: str | Path, in_place: bool = False) -> dict:
     files = sorted(path.glob("*.mcap")) if path.is_dir() else []
     if not files:
         raise VkdError(f"{path} is not a bag directory with an .mcap file", "pass the directory given to vkd record --out")
+    if len(files) > 1:
+        raise VkdError(f"{path} holds {len(files)} .mcap files ({', '.join(f.name for f in files[:4])}); a KD bag has "
+                       "exactly one", "move the extra files out of the bag directory, then repair it")
     mcap_path = files[0]
     with open(mcap_path, "rb") as f:
         s = scan(f, mcap_path)
@@ -416,13 +419,18 @@ def repair(path: str | Path, in_place: bool = False) -> dict:
             provenance = {}
     if not provenance:
         provenance = next((m for _, _, name, m in s.metadata if name == "vkd"), {})
-    if not s.finished or not (path / "metadata.yaml").is_file():
+    try:
+        read_metadata(path)
+        metadata_ok = True
+    except VkdError:
+        metadata_ok = False  # missing or damaged: written anew
+    if not s.finished or not metadata_ok:
         known = {t: n for t, n in counts.items() if t in rosbag2_topics()}
         meta = rosbag2_metadata(path, known, min(times) if times else 0, max(times) if times else 0, provenance)
         meta["rosbag2_bagfile_information"]["relative_file_paths"] = [mcap_path.name]
         meta["rosbag2_bagfile_information"]["files"][0]["path"] = mcap_path.name
         write_metadata_yaml(path, meta)
-    return {"path": str(path), "was_complete": s.finished,
+    return {"path": str(path), "was_complete": s.finished, "metadata_rewritten": not s.finished or not metadata_ok,
             "bytes_dropped": sum(n for _, n, _ in s.dropped),
             "dropped": list(s.dropped), "chunks": len(s.chunks), "messages": counts,
             "original": str(original) if original else None, "repaired": str(mcap_path)}

@@ -6,7 +6,6 @@ import json
 from pathlib import Path
 
 import numpy as np
-import yaml
 
 from vkd_env.errors import VkdError
 
@@ -15,11 +14,10 @@ def describe(path: str | Path) -> dict:
     """Episodes, steps, returns, teacher, provenance and topics of a KD bag."""
     from vkd_train.bags.dataset import _episodes, read_bag
 
+    from vkd_train.bags.metadata import read_metadata
+
     path = Path(path)
-    meta_file = path / "metadata.yaml"
-    if not meta_file.is_file():
-        raise VkdError(f"{path} has no metadata.yaml", f"not a bag, or a killed recording: try `vkd bag repair {path}`")
-    meta = yaml.safe_load(meta_file.read_text())["rosbag2_bagfile_information"]
+    meta = read_metadata(path)
     bag = read_bag(path)
     eps = _episodes(bag)
     returns = [float(bag.transitions[rows, 0].sum()) for rows in eps]
@@ -28,9 +26,10 @@ def describe(path: str | Path) -> dict:
             "returns": returns, "return_mean": float(np.mean(returns)) if returns else None,
             "return_std": float(np.std(returns)) if returns else None,
             "teacher": prov.get("teacher"), "teacher_sha256": prov.get("teacher_sha256"), "env_id": prov.get("env_id"),
-            "provenance": prov, "duration_s": meta["duration"]["nanoseconds"] / 1e9, "version": meta["version"],
-            "storage": meta["storage_identifier"],
-            "topics": {t["topic_metadata"]["name"]: {"type": t["topic_metadata"]["type"], "count": t["message_count"]}
+            "provenance": prov, "duration_s": float(meta["duration"].get("nanoseconds") or 0) / 1e9,
+            "version": meta["version"], "storage": meta["storage_identifier"],
+            "topics": {str(t["topic_metadata"].get("name")): {"type": t["topic_metadata"].get("type"),
+                                                              "count": t.get("message_count")}
                        for t in meta["topics_with_message_count"]}}
 
 
@@ -57,11 +56,14 @@ def repair(args: argparse.Namespace) -> int:
 
     result = do_repair(args.path)
     if result["was_complete"]:
-        print(f"{args.path} was complete; nothing to repair")
+        done = "metadata.yaml rewritten" if result["metadata_rewritten"] else "nothing to repair"
+        print(f"{args.path} was complete; {done}")
     else:
         msgs = ", ".join(f"{k} {v}" for k, v in sorted(result["messages"].items()))
-        print(f"repaired {args.path}: kept {result['chunks']} chunks ({msgs}); dropped {result['bytes_dropped']} "
-              "bytes of an unfinished block")
+        dropped = "; ".join(f"{n} bytes at offset {at} ({why})" for at, n, why in result["dropped"]) or "nothing"
+        print(f"repaired {args.path}: kept {result['chunks']} chunks ({msgs}); dropped {dropped}")
+        if result["original"]:
+            print(f"the original file is kept unchanged as {result['original']}")
     return 0
 
 

@@ -28,8 +28,34 @@ def _target(spec: str) -> Callable[[argparse.Namespace], int]:
     return call
 
 
+def _number(kind, low, what: str):
+    """An argparse type: ``kind`` (int or float), finite, at least ``low``; argparse names the flag."""
+    def parse(text: str):
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not {'an integer' if kind is int else 'a number'}") from None
+        if value != value or value in (float("inf"), float("-inf")) or value < low:
+            raise argparse.ArgumentTypeError(f"{text} must be {what}")
+        return value
+
+    return parse
+
+
+POSITIVE_INT = _number(int, 1, "at least 1")
+COUNT = _number(int, 0, "at least 0")
+POSITIVE = _number(float, 1e-300, "a finite number above 0")
+
+
+def _domain(text: str) -> int:
+    value = _number(int, 0, "a ROS_DOMAIN_ID in 0..232")(text)
+    if value > 232:
+        raise argparse.ArgumentTypeError(f"{text} must be a ROS_DOMAIN_ID in 0..232")
+    return value
+
+
 def _seed(p: argparse.ArgumentParser, default: int = 0) -> None:
-    p.add_argument("--seed", type=int, default=default, help=f"random seed (default {default})")
+    p.add_argument("--seed", type=COUNT, default=default, help=f"random seed (default {default})")
 
 
 def _json(p: argparse.ArgumentParser) -> None:
@@ -54,20 +80,20 @@ def build_parser() -> argparse.ArgumentParser:
                    help="staged (default): state PPO -> DAgger bootstrap -> pixel PPO finetune; direct: pixel PPO only (hours)")
     p.add_argument("--out", required=True, help="checkpoint path to write (.pt); work files go to OUT.work/")
     _seed(p)
-    p.add_argument("--rounds", type=int, default=6, help="staged: at most this many DAgger rounds (default 6)")
-    p.add_argument("--updates", type=int, default=1000, help="staged: Adam updates (batch 128) per DAgger round")
-    p.add_argument("--finetune-steps", type=int, default=20_000,
+    p.add_argument("--rounds", type=POSITIVE_INT, default=6, help="staged: at most this many DAgger rounds (default 6)")
+    p.add_argument("--updates", type=POSITIVE_INT, default=1000, help="staged: Adam updates (batch 128) per DAgger round")
+    p.add_argument("--finetune-steps", type=COUNT, default=20_000,
                    help="staged: pixel PPO steps, run only if the bootstrap misses its target (0 = never)")
-    p.add_argument("--direct-steps", type=int, default=1_000_000, help="direct: pixel PPO env steps")
-    p.add_argument("--eval-seed", type=int, default=1_000_000, help="seed of the final 100-episode evaluation")
-    p.add_argument("--threads", type=int, default=2, help="torch CPU threads")
+    p.add_argument("--direct-steps", type=POSITIVE_INT, default=1_000_000, help="direct: pixel PPO env steps")
+    p.add_argument("--eval-seed", type=COUNT, default=1_000_000, help="seed of the final 100-episode evaluation")
+    p.add_argument("--threads", type=POSITIVE_INT, default=2, help="torch CPU threads")
     p.add_argument("--force", action="store_true", help="replace an existing --out")
     p.set_defaults(func=_target("vkd_train.learn.teacher:run"))
 
     p = sub.add_parser("evaluate", help="evaluate a policy checkpoint in the pixel env (vectorised, greedy)")
     p.add_argument("--policy", required=True, help="a teacher or head checkpoint (a head is composed with its teacher)")
     p.add_argument("--env", choices=ENVS, required=True, help="pixel environment")
-    p.add_argument("--episodes", type=int, default=100, help="episodes; episode k is seeded SEED + k (default 100)")
+    p.add_argument("--episodes", type=POSITIVE_INT, default=100, help="episodes; episode k is seeded SEED + k (default 100)")
     _seed(p)
     _json(p)
     p.set_defaults(func=_target("vkd_train.learn.evaluation:run"))
@@ -75,12 +101,12 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("record", help="record teacher rollouts over ROS 2 into an MCAP bag")
     p.add_argument("--teacher", required=True, help="teacher checkpoint that acts and labels every step")
     p.add_argument("--env", choices=ENVS, required=True, help="pixel environment")
-    p.add_argument("--episodes", type=int, default=10, help="episodes to record (ignored with --steps)")
-    p.add_argument("--steps", type=int, default=None,
+    p.add_argument("--episodes", type=POSITIVE_INT, default=10, help="episodes to record (ignored with --steps)")
+    p.add_argument("--steps", type=POSITIVE_INT, default=None,
                    help="record whole episodes until at least this many steps (instead of --episodes)")
     p.add_argument("--out", required=True, help="bag directory to create (never overwritten)")
     _seed(p)
-    p.add_argument("--domain-id", type=int, default=None,
+    p.add_argument("--domain-id", type=_domain, default=None,
                    help="ROS_DOMAIN_ID for the recording's nodes (default: a private one derived from the pid)")
     p.set_defaults(func=_target("vkd_train.launch.record:run"))
 
@@ -115,17 +141,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--temperature", type=float, default=2.0, help="distillation temperature T (default 2)")
     p.add_argument("--epochs", type=int, default=20, help="passes over the dataset (default 20)")
     p.add_argument("--batch-size", type=int, default=256, help="samples per Adam step (default 256)")
-    p.add_argument("--lr", type=float, default=None, help="Adam learning rate of classical heads and the angle bottleneck (default 1e-3)")
-    p.add_argument("--lr-circuit", type=float, default=None,
+    p.add_argument("--lr", type=POSITIVE, default=None, help="Adam learning rate of classical heads and the angle bottleneck (default 1e-3)")
+    p.add_argument("--lr-circuit", type=POSITIVE, default=None,
                    help="Adam learning rate of a VQC's rotation angles and read-out (default 1e-2)")
     _seed(p)
     p.add_argument("--eval-every", type=int, default=5, help="evaluate every K epochs (and at the end)")
     p.add_argument("--eval-episodes", type=int, default=100, help="episodes per evaluation (default 100)")
-    p.add_argument("--eval-seed", type=int, default=1_000_000, help="seed of evaluation episode 0")
+    p.add_argument("--eval-seed", type=COUNT, default=1_000_000, help="seed of evaluation episode 0")
     p.add_argument("--backend", choices=("fused", "default.qubit", "lightning.qubit"), default="fused",
                    help="VQC simulator (VQC heads only)")
     p.add_argument("--teacher", default=None, help="teacher checkpoint (default: the one the bags name)")
-    p.add_argument("--threads", type=int, default=1,
+    p.add_argument("--threads", type=POSITIVE_INT, default=1,
                    help="CPU threads (default 1: more threads on busy cores slow these small steps down); "
                         "torch's, and for a VQC head on the fused C kernels the kernels' during training")
     p.add_argument("--out", required=True, help="output directory")
@@ -139,7 +165,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("config", help="grid YAML, e.g. configs/paper_main.yaml")
     p.add_argument("--executor", choices=("local", "ray"), default="local",
                    help="local: a process pool on this machine (default); ray: Ray tasks (pip install ray)")
-    p.add_argument("--jobs", type=int, default=1, help="parallel runs (local: processes)")
+    p.add_argument("--jobs", type=POSITIVE_INT, default=1, help="parallel runs (local: processes)")
     p.add_argument("--ray-address", default=None, help="Ray cluster address (default: RAY_ADDRESS or a local Ray)")
     p.add_argument("--envs", nargs="+", choices=ENVS, default=None, help="only these envs of the grid")
     p.add_argument("--teacher-seeds", nargs="+", type=int, default=None, help="only these teacher seeds of the grid")
@@ -153,7 +179,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("bench", help="side-by-side speed benchmarks, with ratios")
     bench = p.add_subparsers(dest="bench_command", metavar="BENCH", required=True)
     q = bench.add_parser("render", help="fast renderer vs gymnasium's reference render, both envs")
-    q.add_argument("--frames", type=int, default=2000, help="frames per renderer and env")
+    q.add_argument("--frames", type=POSITIVE_INT, default=2000, help="frames per renderer and env")
     _seed(q)
     _json(q)
     q.set_defaults(func=_target("vkd_train.bench.render:run"))
@@ -163,14 +189,14 @@ def build_parser() -> argparse.ArgumentParser:
     _json(q)
     q.set_defaults(func=_target("vkd_train.bench.heads:run"))
     q = bench.add_parser("dataset", help="bag reading: fast CDR path vs rosbags AnyReader")
-    q.add_argument("--steps", type=int, default=50_000, help="steps of the synthetic bag (default 50000)")
+    q.add_argument("--steps", type=POSITIVE_INT, default=50_000, help="steps of the synthetic bag (default 50000)")
     q.add_argument("--bag", default=None, help="measure on this bag instead of a synthetic one")
     _seed(q)
     _json(q)
     q.set_defaults(func=_target("vkd_train.bench.dataset:run"))
     q = bench.add_parser("loop", help="lockstep steps/s and latency over ROS vs in-process")
     q.add_argument("--env", choices=ENVS, default="cartpole", help="pixel environment (default cartpole)")
-    q.add_argument("--steps", type=int, default=2000, help="steps measured per head over ROS")
+    q.add_argument("--steps", type=POSITIVE_INT, default=2000, help="steps measured per head over ROS")
     q.add_argument("--heads", nargs="+", default=["teacher", "d512", "d16", "d8", "angle", "amplitude"],
                    choices=["teacher", *HEADS], help="heads to measure (default: all)")
     _seed(q)
@@ -181,9 +207,9 @@ def build_parser() -> argparse.ArgumentParser:
     _seed(p)
     p.add_argument("--env", choices=ENVS, default="cartpole", help="pixel environment (default cartpole)")
     p.add_argument("--teacher", default=None, help="teacher checkpoint (default: the shipped seed-0 teacher)")
-    p.add_argument("--episodes", type=int, default=6, help="teacher episodes to record")
-    p.add_argument("--epochs", type=int, default=10, help="distillation epochs per head")
-    p.add_argument("--deploy-episodes", type=int, default=5, help="episodes per deployed policy over ROS 2")
+    p.add_argument("--episodes", type=POSITIVE_INT, default=6, help="teacher episodes to record")
+    p.add_argument("--epochs", type=POSITIVE_INT, default=10, help="distillation epochs per head")
+    p.add_argument("--deploy-episodes", type=POSITIVE_INT, default=5, help="episodes per deployed policy over ROS 2")
     p.add_argument("--out", default=None, help="output folder (default runs/demo/<timestamp>)")
     p.set_defaults(func=_target("vkd_train.cli.demo:run"))
     return parser

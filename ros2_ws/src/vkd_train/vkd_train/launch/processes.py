@@ -5,12 +5,13 @@ import fcntl
 import os
 import shutil
 import sys
-import tempfile
 
 from vkd_env.errors import VkdError
 
 #: Domains vkd takes for the loops it starts itself (``vkd record``, evaluation over ROS, benches).
 PRIVATE_DOMAINS = range(51, 101)
+#: Where the domain locks live: machine-wide like the DDS domains themselves (not ``$TMPDIR``).
+LOCK_DIR = "/tmp"
 _claimed: dict[int, int] = {}  # domain -> the fd of its lock file, held while this process lives
 
 
@@ -23,9 +24,10 @@ def claim_domain(domains: range = PRIVATE_DOMAINS) -> int:
 
     Inside 0..101, the range whose DDS ports stay below Linux's ephemeral ports. Never this shell's own
     ``ROS_DOMAIN_ID``, so a loop does not talk to the user's other nodes. The claim is an exclusive
-    ``flock`` on ``$TMPDIR/vkd-ros-domain-<id>.lock``, released when the process ends (also when it is
-    killed), so two loops started at once -- two test runs, two ``vkd record`` -- never share a domain.
-    A process asking again gets the domain it already holds.
+    ``flock`` on ``/tmp/vkd-ros-domain-<id>.lock`` (any user may take it: the file is world-writable),
+    released when the process ends (also when it is killed), so two loops started at once -- two test
+    runs, two ``vkd record`` -- never share a domain. A lock file that cannot be opened counts as
+    taken. A process asking again gets the domain it already holds.
 
     Raises:
         VkdError: every domain of ``domains`` is taken.
@@ -39,9 +41,14 @@ def claim_domain(domains: range = PRIVATE_DOMAINS) -> int:
         domain = domains[(start + k) % len(domains)]
         if str(domain) == own:
             continue
-        path = os.path.join(tempfile.gettempdir(), f"vkd-ros-domain-{domain}.lock")
-        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o600)
+        path = os.path.join(LOCK_DIR, f"vkd-ros-domain-{domain}.lock")
         try:
+            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
+        except OSError:
+            continue  # another user's lock file we may not open: taken
+        try:
+            if os.fstat(fd).st_uid == os.getuid():
+                os.fchmod(fd, 0o666)  # whoever comes next, of any user, can take it in turn
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError:
             os.close(fd)

@@ -209,6 +209,9 @@ def distill(cfg: dict, progress: bool = True) -> dict:
             if timer is not None:
                 timer.settle()
             opt.step()
+            if not math.isfinite(loss.item()):
+                raise VkdError(f"the {cfg['head']} head's distillation loss became {loss.item()} in epoch {epoch}",
+                               "lower --lr / --lr-circuit, or check the bag (vkd bag info)")
             total += loss.item() * len(idx)
         train_seconds += time.perf_counter() - t0
         losses.append(total / len(order))
@@ -258,6 +261,9 @@ def config_from_args(args: argparse.Namespace) -> dict:
 
 def run(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
+    if Path(cfg["out"]).exists() and not Path(cfg["out"]).is_dir():
+        raise VkdError(f"--out {cfg['out']} is a file; distill writes a folder (best.pt, final.pt, result.json)",
+                       "choose a folder for --out")
     if (Path(cfg["out"]) / "result.json").exists() and not args.force:
         raise VkdError(f"{cfg['out']} already holds a result.json", "choose another --out, or pass --force")
     if cfg["epochs"] < 1 or cfg["eval_every"] < 1 or cfg["batch_size"] < 1 or cfg["eval_episodes"] < 1:

@@ -244,7 +244,8 @@ def test_budget_takes_whole_episodes_deterministically(tmp_path):
         assert len(dataset.load(bag, budget=3, seed=0)) == 3  # not one episode fits: the first is cut
 
 
-SAMPLE = Path(__file__).resolve().parents[1] / "bags" / "samples" / "acrobot_seed0_3ep"
+ROOT = Path(__file__).resolve().parents[1]
+SAMPLE = ROOT / "bags" / "samples" / "acrobot_seed0_3ep"
 
 
 def _play(procs, tmp_path, bag, env_name, home, *mode):
@@ -284,6 +285,38 @@ def test_player_replays_the_committed_sample_bag_with_its_varying_frame_ids(proc
         assert answered == steps or ("unanswered" in out and "warning" in err), out + err
     else:
         assert answered == steps, out
+
+
+def _rosbags_kd_bag(path: Path, steps: int) -> Path:
+    """A whole KD bag written by rosbags itself (its MCAP writer, its serialiser), with Image frame ids
+    of varying length (hence records of varying size), frames that change every step."""
+    from rosbags.rosbag2 import StoragePlugin, Writer
+
+    ts = bf.typestore()
+    rng = np.random.default_rng(0)
+    with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as w:
+        conns = {topic: w.add_connection(topic, bf.TYPES[topic], typestore=ts) for topic in bf.TYPES}
+        for k in range(steps):
+            stamp = 5_000 + k
+            frame = rng.integers(0, 256, (84, 84, 4), dtype=np.uint8)
+            image = ts.types["sensor_msgs/msg/Image"](header=bf._header(ts, stamp, "x" * (k % 13)), height=84,
+                                                      width=84, encoding="8UC4", is_bigendian=0, step=336,
+                                                      data=frame.reshape(-1))
+            w.write(conns[bf.OBS], stamp, bytes(ts.serialize_cdr(image, bf.TYPES[bf.OBS])))
+            w.write(conns[bf.FEATURES], stamp, bf.encode_features(np.full(512, k, np.float32)))
+            w.write(conns[bf.ACTION], stamp, bf.encode_action(stamp, np.array([0.1, 0.2], np.float32), k % 2))
+            w.write(conns[bf.TRANSITION], stamp, bf.encode_transition(stamp, [1.0, 0.0, 0.0, k // 10, k % 10]))
+    return path
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_player_replays_a_kd_bag_written_by_rosbags_with_varying_record_sizes(procs, tmp_path):
+    bag = _rosbags_kd_bag(tmp_path / "rosbags_kd", 40)
+    assert len(dataset.load(bag)) == 40
+    out, err, code = _play(procs, tmp_path, bag, "cartpole", ROOT)
+    assert code == 0, out + err
+    assert "answered 40/40 observations (0 published ones unanswered)" in out, out
 
 
 @pytest.mark.slow

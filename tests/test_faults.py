@@ -132,8 +132,9 @@ def test_head_node_killed_and_restarted_the_env_waits_reports_the_pause_and_cont
     # the pause itself: one more pause, at least as long as the head was away (less the two hops)
     assert after["pauses"] >= before["pauses"] + 1
     assert after["longest_pause_s"] >= max(before["longest_pause_s"], absence - 0.5) > 2.5, (before, after, absence)
-    # the pending observation went out again every resend_s while nobody answered
-    assert after["resent"] - before["resent"] >= int(absence / 0.5) - 2
+    # the pending observation went out again every resend_s while nobody answered (its watchdog ticks
+    # every 0.25 s, so a resend comes 0.5 to 0.75 s after the previous one; none at all is the failure)
+    assert after["resent"] - before["resent"] >= int(absence / 0.75) - 1 >= 3, (before, after, absence)
     # copies the restarted head answered twice are counted, and never applied: every stale answer was one
     assert after["stale"] - before["stale"] == after["duplicate"] - before["duplicate"] <= (
         after["resent"] - before["resent"])

@@ -138,9 +138,14 @@ def test_head_node_killed_and_restarted_the_env_waits_reports_the_pause_and_cont
     # copies the restarted head answered twice are counted, and never applied: every stale answer was one
     assert after["stale"] - before["stale"] == after["duplicate"] - before["duplicate"] <= (
         after["resent"] - before["resent"])
-    # the restarted head may answer the pending observation before this listener has discovered it
+    # the restarted head answers before this listener has discovered it: its first answers (and only
+    # those, one unbroken run from the step pending at the kill) are unseen here; for them the action the
+    # env applied is still checked against the in-process one, only the logits cannot be
+    unseen = [k for k, s in enumerate(got) if s["action"] is None]
+    assert unseen == list(range(unseen[0], unseen[0] + len(unseen))) if unseen else True, unseen
+    assert len(unseen) <= 300, len(unseen)
     assert_same_steps(got, trace(_policy(home, "d8"), "acrobot", len(episodes), seed=0, first=episodes.start),
-                      unseen=1)
+                      unseen=len(unseen))
 
 
 def test_env_node_restarted_head_node_keeps_serving(home, monkeypatch):

@@ -182,7 +182,14 @@ class RosLoop:
             try:
                 p.wait(timeout=15)
             except subprocess.TimeoutExpired:
-                self.kill(p)
+                pass
+            # then the whole process group, always: `ros2 run` may have exited while the node it started
+            # still lingers, and a node left over on this domain would talk to the next loop started here
+            self.kill(p)
+            try:
+                p.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                pass
         self.executor.shutdown()
         self.node.destroy_node()
         import rclpy

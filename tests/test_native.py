@@ -40,6 +40,23 @@ def _survived(proc) -> str:
 
 
 # ----------------------------------------------------------------------------- circuit: bad arguments
+#: The end of a bad-argument script run in a subprocess: every ``cases`` entry (call, message pattern)
+#: is called after ``reset()``, and what it did is printed as JSON ("ok": the expected clear error).
+REPORT_CASES = r'''
+import json, re
+report = {}
+for name, (call, pattern) in cases.items():
+    reset()
+    try:
+        got = call()
+        report[name] = f"no error (returned {type(got).__name__})"
+    except (ValueError, TypeError) as error:
+        report[name] = "ok" if re.search(pattern, str(error)) else f"wrong message: {error}"
+    except Exception as error:
+        report[name] = f"wrong exception {type(error).__name__}: {error}"
+print(json.dumps(report))
+'''
+
 BAD_CIRCUIT_CALLS = r'''
 import json, math, torch
 from vkd_policy import circuit_c, fused
@@ -85,19 +102,9 @@ cases = {
     "negative THREADS": (lambda: (setattr(circuit_c, "THREADS", -2), circuit_c.circuit("angle", torch.rand(5, 8), w8)),
                          r"THREADS"),
 }
-report = {}
-for name, (call, pattern) in cases.items():
+def reset():
     circuit_c.THREADS = 1
-    try:
-        got = call()
-        report[name] = f"no error (returned {type(got).__name__})"
-    except (ValueError, TypeError) as error:
-        import re
-        report[name] = "ok" if re.search(pattern, str(error)) else f"wrong message: {error}"
-    except Exception as error:
-        report[name] = f"wrong exception {type(error).__name__}: {error}"
-print(json.dumps(report))
-'''
+''' + REPORT_CASES
 
 
 def test_bad_circuit_arguments_raise_clear_errors_never_crash():
@@ -456,17 +463,9 @@ cases = {
     "renderer NaN state": (lambda: cart.frames(np.array([[np.nan, 0, 0, 0]])), r"finite|NaN"),
     "renderer short state": (lambda: cart.frame([0.0, 0.0]), r"at least 4"),
 }
-report = {}
-for name, (call, pattern) in cases.items():
-    try:
-        call()
-        report[name] = "no error"
-    except (ValueError, TypeError) as error:
-        report[name] = "ok" if re.search(pattern, str(error)) else f"wrong message: {error}"
-    except Exception as error:
-        report[name] = f"wrong exception {type(error).__name__}: {error}"
-print(json.dumps(report))
-'''
+def reset():
+    pass
+''' + REPORT_CASES
 
 
 def test_bad_raster_arguments_raise_clear_errors_never_crash():

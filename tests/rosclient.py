@@ -18,13 +18,20 @@ class Client:
         self.node = Node(name, context=self.context)
         self.executor = rclpy.executors.SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
-        self.observations: list[Image] = []
+        self.observations: list[Image] = []  # one per stamp: a resent copy (same stamp) is counted in `copies`
+        self.copies: dict[int, int] = {}
         self.episodes: list[dict] = []
         self.diagnostics: dict[str, dict] = {}
-        self.node.create_subscription(Image, OBS_TOPIC, self.observations.append, OBS_SUB_QOS)  # keeps all
+        self.node.create_subscription(Image, OBS_TOPIC, self._on_obs, OBS_SUB_QOS)  # keeps all
         self.node.create_subscription(DiagnosticArray, EPISODE_TOPIC, self._on_episode, EPISODE_SUB_QOS)
         self.node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, 10)
         self.actions = self.node.create_publisher(Joy, ACTION_TOPIC, ACTION_QOS)
+
+    def _on_obs(self, msg: Image) -> None:
+        stamp = stamp_to_ns(msg.header.stamp)
+        self.copies[stamp] = self.copies.get(stamp, 0) + 1
+        if self.copies[stamp] == 1:
+            self.observations.append(msg)
 
     def _on_episode(self, msg):
         for s in msg.status:

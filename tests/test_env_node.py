@@ -64,6 +64,35 @@ def test_lockstep_steps_exactly_once_per_valid_action_and_matches_in_process(pro
     assert node.wait(timeout=20) == 0  # episodes:=2 -> it exits cleanly when done
 
 
+def test_a_new_action_writer_gets_the_pending_observation_again_once(procs, client):
+    """DDS matches the two directions of a pair separately: a policy can hear the observation and answer
+    before the env's reader has matched its writer, and that answer reaches no one (seen under load: the
+    loop then waited ``resend_s``). So when a new action writer matches while an observation is pending,
+    the env sends it again once, shortly after, if it is still unanswered; counted as ``rematched``."""
+    from sensor_msgs.msg import Joy
+    from vkd_env.topics import ACTION_QOS, ACTION_TOPIC
+
+    start_env_node(procs, "env:=acrobot", "seed:=1")  # resend_s 60: no timed resend in this test
+    client.spin_until(lambda: client.observations, what="first observation")
+    first = client.observations[-1]
+    stamp = stamp_to_ns(first.header.stamp)
+    client.spin(1.5)  # the copy for the client's own writer, if it matched after the observation, is out
+    copies = client.copies[stamp]
+    late = client.node.create_publisher(Joy, ACTION_TOPIC, ACTION_QOS)
+    client.spin_until(lambda: client.copies[stamp] == copies + 1, timeout=15,
+                      what="the observation sent again after the new writer matched")
+    client.spin(1.5)
+    assert client.copies[stamp] == copies + 1, "more than one copy for one new writer"
+    answer = Joy(buttons=[1])
+    answer.header.stamp = first.header.stamp
+    late.publish(answer)
+    client.spin_until(lambda: len(client.observations) == 2, timeout=10, what="the step")
+    client.spin_until(lambda: client.diagnostics.get("vkd/env_node", {}).get("steps") == "1", timeout=5,
+                      what="diagnostics after the step")
+    d = client.diagnostics["vkd/env_node"]
+    assert (d["resent"], d["duplicate"], d["stale"]) == ("0", "0", "0") and int(d["rematched"]) >= 1, d
+
+
 def test_stale_out_of_range_and_malformed_actions_are_rejected_and_counted(procs, client):
     node = start_env_node(procs, "env:=acrobot", "seed:=1")
     client.spin_until(lambda: client.observations, what="first observation")

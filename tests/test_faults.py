@@ -50,7 +50,8 @@ def _env_counts(loop) -> dict:
     before = loop.diagnostics.get("vkd/env_node", {}).get("steps")
     loop.spin_until(lambda: loop.diagnostics.get("vkd/env_node", {}).get("steps") != before, 10, "fresh diagnostics")
     d = loop.diagnostics["vkd/env_node"]
-    return {k: float(d[k]) for k in ("steps", "stale", "duplicate", "resent", "pauses", "longest_pause_s", "malformed")}
+    return {k: float(d[k]) for k in ("steps", "stale", "duplicate", "resent", "rematched", "pauses", "longest_pause_s",
+                                     "malformed")}
 
 
 def _complete_episodes(loop, at_least: int) -> range:
@@ -100,7 +101,7 @@ def test_head_swapped_mid_episode_every_step_is_the_old_head_s_then_the_new_one_
     want = trace(Switching(_policy(home, "d8"), _policy(home, "amplitude"), swap), "acrobot", len(episodes),
                  seed=0, first=episodes.start)
     assert_same_steps(got, want)  # not one step lost, doubled, or answered by the other head
-    assert [counts[k] - before[k] for k in ("stale", "duplicate", "resent")] == [0, 0, 0]
+    assert [counts[k] - before[k] for k in ("stale", "duplicate", "resent", "rematched")] == [0, 0, 0, 0]
 
 
 def test_head_node_killed_and_restarted_the_env_waits_reports_the_pause_and_continues(home, monkeypatch):
@@ -121,8 +122,12 @@ def test_head_node_killed_and_restarted_the_env_waits_reports_the_pause_and_cont
         frozen = len(loop.attached.transitions)
         last_before = max(t for t in arrivals if t <= killed_at + 0.5)  # an action already on the wire may land
         assert not [t for t in arrivals if t > killed_at + 0.5], "the env advanced without a policy"
+        answered = len(loop.attached.actions)
         loop.head = loop.start_head()
         loop.spin_until(lambda: len(loop.attached.transitions) >= frozen + 30, 90, "30 steps after the restart")
+        # the listener discovers the new head a while after the env does (seconds on a busy machine): wait
+        # until it has seen 30 of its answers, so the logits after the restart are checked too
+        loop.spin_until(lambda: len(loop.attached.actions) >= answered + 30, 90, "30 answers of the new head seen here")
         absence = min(t for t in arrivals if t > killed_at + 0.5) - last_before
         episodes = _complete_episodes(loop, len({s["episode"] for s in steps()}) + 1)
         got = loop.attached.steps(episodes)
@@ -136,14 +141,15 @@ def test_head_node_killed_and_restarted_the_env_waits_reports_the_pause_and_cont
     # every 0.25 s, so a resend comes 0.5 to 0.75 s after the previous one; none at all is the failure)
     assert after["resent"] - before["resent"] >= int(absence / 0.75) - 1 >= 3, (before, after, absence)
     # copies the restarted head answered twice are counted, and never applied: every stale answer was one
+    # (a copy is a resend, or the one resend after the new head's writer matched)
     assert after["stale"] - before["stale"] == after["duplicate"] - before["duplicate"] <= (
-        after["resent"] - before["resent"])
+        after["resent"] - before["resent"] + after["rematched"] - before["rematched"])
     # the restarted head answers before this listener has discovered it: its first answers (and only
     # those, one unbroken run from the step pending at the kill) are unseen here; for them the action the
     # env applied is still checked against the in-process one, only the logits cannot be
     unseen = [k for k, s in enumerate(got) if s["action"] is None]
     assert unseen == list(range(unseen[0], unseen[0] + len(unseen))) if unseen else True, unseen
-    assert len(unseen) <= 300, len(unseen)
+    assert len(got) - (unseen[-1] + 1 if unseen else 0) >= 30, "fewer than 30 steps after the restart had logits seen"
     assert_same_steps(got, trace(_policy(home, "d8"), "acrobot", len(episodes), seed=0, first=episodes.start),
                       unseen=len(unseen))
 

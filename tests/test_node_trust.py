@@ -105,7 +105,9 @@ def test_env_node_takes_an_integer_resend_s(procs, observer, tmp_path):
     node = _start(procs, [ROS2, "run", "vkd_env", "env_node", "--ros-args", "-p", "resend_s:=1", "-p", "episodes:=1"],
                   tmp_path / "env.log")
     observer.spin_until(lambda: observer.observations, what="an observation")
-    observer.spin_until(lambda: len(observer.observations) >= 2, timeout=10, what="the observation re-sent after 1 s")
+    observer.spin_until(lambda: max(observer.copies.values()) >= 2, timeout=10, what="the observation sent again")
+    observer.spin_until(lambda: observer.diag("vkd/env_node").get("resent", "0") != "0", timeout=10,
+                        what="the copy counted as a resend after 1 s (not only as the copy for a new writer)")
     assert node.poll() is None
     node.send_signal(signal.SIGINT)
     assert node.wait(timeout=20) == 0

@@ -10,6 +10,10 @@ Topic contract (names and QoS in :mod:`vkd_env.topics`; ``docs/topics.md`` has t
   a policy that (re)starts late still receives the observation it has to answer. If no action
   comes within ``resend_s`` the observation is published again (same stamp); the wait is reported
   as a pause (log, ``/diagnostics``), and a second answer to an applied step counts as a duplicate.
+  When a new publisher appears on the action topic while an observation is pending, the observation
+  is sent again once, ``REMATCH_GRACE_S`` later, if still unanswered (counted as ``rematched``): DDS
+  matches the two directions of a pair separately, so a policy can receive the observation and answer
+  before this node's reader has matched its writer, and that first answer is lost.
 * ``/vkd/action`` (``sensor_msgs/Joy``, subscribed): ``buttons[0]`` is the action,
   ``axes`` may carry the logits; ``header.stamp`` must equal the observation's stamp.
   Reliable, volatile, keep all.
@@ -40,6 +44,7 @@ import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.duration import Duration
+from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.node import Node
 from sensor_msgs.msg import Image, JointState, Joy
 from std_srvs.srv import Trigger
@@ -50,6 +55,9 @@ from vkd_env.spin import declare_checked, one_line, publish_status, spin_until
 from vkd_env.topics import (ACTION_QOS, ACTION_TOPIC, EPISODE_QOS, EPISODE_TOPIC, OBS_QOS, OBS_TOPIC, RESET_SERVICE,
                             TRANSITION_FIELDS, TRANSITION_TOPIC, ns_to_stamp, observation_to_image, stamp_to_ns)
 
+# after a new action publisher matched: how long an answer already on its way gets before the pending
+# observation goes out again (long enough that a head that heard it answers first, so no duplicate)
+REMATCH_GRACE_S = 0.5
 CHOICES = {"env": tuple(ENV_IDS), "mode": ("lockstep", "realtime"), "renderer": ("fast", "gymnasium")}
 # (name, default, description, limits): every parameter typed and bounded; read-only (fixed at start)
 PARAMETERS = (
@@ -78,11 +86,13 @@ class EnvNode(Node):
         self.episode_pub = self.create_publisher(DiagnosticArray, EPISODE_TOPIC, EPISODE_QOS)
         self.transition_pub = self.create_publisher(JointState, TRANSITION_TOPIC, EPISODE_QOS)
         self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
-        self.create_subscription(Joy, ACTION_TOPIC, self._on_action, ACTION_QOS)
+        self.create_subscription(Joy, ACTION_TOPIC, self._on_action, ACTION_QOS,
+                                 event_callbacks=SubscriptionEventCallbacks(matched=self._on_action_matched))
         self.create_service(Trigger, RESET_SERVICE, self._on_reset)
 
         self.counts = {"steps": 0, "episodes": 0, "stale": 0, "duplicate": 0, "out_of_range": 0, "malformed": 0,
-                       "missed_deadlines": 0, "resent": 0, "pauses": 0}
+                       "missed_deadlines": 0, "resent": 0, "rematched": 0, "pauses": 0}
+        self._rematch: tuple[float, int] | None = None  # (when, stamp): resend after a new action publisher
         self.resend_s = float(p["resend_s"])
         self.longest_pause_s = 0.0
         self.waits_ms: deque[float] = deque(maxlen=2000)
@@ -122,11 +132,21 @@ class EnvNode(Node):
         self.pending_msg = observation_to_image(obs, self.pending, f"vkd/{self.env_name}/{self.episode}/{self.t}")
         self.obs_pub.publish(self.pending_msg)
 
+    def _on_action_matched(self, info) -> None:
+        """A policy's action writer matched: an answer it sent before this may be lost (see module doc)."""
+        if info.current_count_change > 0 and self.mode == "lockstep" and not self.done and self.pending is not None:
+            self._rematch = (time.monotonic() + min(REMATCH_GRACE_S, self.resend_s), self.pending)
+
     def _on_watchdog(self) -> None:
         """Lockstep: resend the pending observation to a policy that lost it, and report the pause."""
         if self.done or self.mode != "lockstep" or self.pending is None:
             return
         now = time.monotonic()
+        if self._rematch is not None and now >= self._rematch[0]:
+            if self._rematch[1] == self.pending:  # still unanswered since the new writer matched
+                self.counts["rematched"] += 1
+                self.obs_pub.publish(self.pending_msg)
+            self._rematch = None
         if now - self.sent_at >= self.resend_s:
             self.counts["resent"] += 1
             self.sent_at = now

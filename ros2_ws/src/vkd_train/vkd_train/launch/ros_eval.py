@@ -79,9 +79,12 @@ class RosLoop:
         self.first_episode = 0
         if attach is not None:
             to_head = [s for s in self.node.subscriptions if s.topic_name.endswith("/action")]
+            heard = _count_messages(to_head)
             try:
-                self.spin_until(lambda: all(s.get_publisher_count() >= 1 for s in to_head), 60,
-                                "the listeners to match the head_node")
+                # matched here (the reader side) is not enough: the head's writer matches this reader on its
+                # own time, and sends nothing to it before. An answer that arrived proves both directions.
+                self.spin_until(lambda: all(s.get_publisher_count() >= 1 for s in to_head) and all(heard.values()), 60,
+                                "the listeners to match the head_node and hear an answer")
                 self.first_episode = self.restart_episode()
             except BaseException:
                 self.close()
@@ -235,3 +238,17 @@ def evaluate_over_ros(env: str, head: str, teacher, head_checkpoint=None, episod
         rate = steps / wall
     return {"returns": returns, "mean": sum(returns) / len(returns), "steps": steps, "wall_s": wall,
             "steps_per_s": rate}
+
+
+def _count_messages(subscriptions) -> dict[int, int]:
+    """Count what each subscription receives from now on (its callback wrapped): {id(sub): count}."""
+    counts = {id(s): 0 for s in subscriptions}
+    for sub in subscriptions:
+        inner = sub.callback
+
+        def counted(*args, _inner=inner, _key=id(sub)):
+            counts[_key] += 1
+            return _inner(*args)
+
+        sub.callback = counted
+    return counts

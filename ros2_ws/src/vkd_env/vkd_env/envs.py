@@ -8,8 +8,9 @@ The registered ids add the v1 500-step time limit and reward thresholds (475, -1
 Observation: uint8 [4, 84, 84], the 4 most recent grayscale frames, oldest first.
 **Padding after reset:** the reset frame is repeated 4 times (like gymnasium's
 ``FrameStackObservation(padding_type="reset")``). Training, recording and deployment all
-use this class (or :class:`FrameStack` for frames that arrive one by one), so the
-padding is identical everywhere.
+use this class (or the contract's :class:`~vkd_env.contract.FrameStack` for frames that arrive one
+by one), so the padding is identical everywhere: the observation contract
+(:mod:`vkd_env.contract`) is the one implementation of frame -> observation.
 
 ``info["state"]`` carries the underlying v1 state vector (float32), e.g. for state teachers.
 """
@@ -22,13 +23,14 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from vkd_env.contract import DEFAULT, FrameStack
 from vkd_env.render import BASE_IDS, FRAME, make_renderer, to_frame
 
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")  # pygame (reference renderer) needs no screen
 os.environ.setdefault("SDL_AUDIODRIVER", "dummy")
 os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
 
-STACK = 4
+STACK = DEFAULT.stack
 ENV_IDS = {"cartpole": "vkd/CartPolePixels-v0", "acrobot": "vkd/AcrobotPixels-v0"}
 THRESHOLDS = {"cartpole": 475.0, "acrobot": -100.0}
 MAX_STEPS = 500
@@ -38,22 +40,6 @@ def base_class(env: str):
     from gymnasium.envs.classic_control import AcrobotEnv, CartPoleEnv
 
     return {"cartpole": CartPoleEnv, "acrobot": AcrobotEnv}[env]
-
-
-class FrameStack:
-    """The observation stack: ``reset(frame)`` pads with the reset frame, ``push`` appends."""
-
-    def __init__(self) -> None:
-        self.frames = np.zeros((STACK, FRAME, FRAME), dtype=np.uint8)
-
-    def reset(self, frame: np.ndarray) -> np.ndarray:
-        self.frames[:] = frame
-        return self.frames.copy()
-
-    def push(self, frame: np.ndarray) -> np.ndarray:
-        self.frames[:-1] = self.frames[1:]
-        self.frames[-1] = frame
-        return self.frames.copy()
 
 
 class PixelEnv(gym.Env):
@@ -75,12 +61,15 @@ class PixelEnv(gym.Env):
         self.action_space = self.base.action_space
         self.observation_space = spaces.Box(0, 255, (STACK, FRAME, FRAME), dtype=np.uint8)
         self.state_space = self.base.observation_space
-        self.stack = FrameStack()
+        self.contract = DEFAULT
+        self.stack = FrameStack(self.contract)
+        self.last_rgb: np.ndarray | None = None  # gymnasium renderer: the RGB render behind the newest frame
 
     def _frame(self) -> np.ndarray:
         if self._fast is not None:
             return self._fast.frame(np.asarray(self.base.state, dtype=np.float64))
-        return to_frame(self.base.render())
+        self.last_rgb = self.base.render()  # kept: render() returns it instead of drawing the same state twice
+        return to_frame(self.last_rgb)
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
@@ -94,8 +83,12 @@ class PixelEnv(gym.Env):
         return obs, float(reward), bool(terminated), bool(truncated), {**info, "state": np.asarray(state, dtype=np.float32)}
 
     def render(self):
-        """The full-resolution RGB frame of gymnasium's own renderer."""
-        return self.base.render() if self.render_mode == "rgb_array" else None
+        """The full-resolution RGB frame of gymnasium's own renderer (uint8 [H, W, 3]: 400x600 CartPole,
+        500x500 Acrobot). With ``renderer="gymnasium"`` it is the very render the newest observation frame
+        was made from (kept by the last ``reset``/``step``, not drawn again)."""
+        if self.render_mode != "rgb_array":
+            return None
+        return self.last_rgb if self.last_rgb is not None else self.base.render()
 
     def close(self) -> None:
         self.base.close()

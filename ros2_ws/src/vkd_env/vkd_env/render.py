@@ -42,9 +42,11 @@ def gray_of(rgb: tuple[int, int, int]) -> float:
 
 
 def to_frame(rgb: np.ndarray) -> np.ndarray:
-    """The reference preprocessing: RGB uint8 [H, W, 3] -> gray -> INTER_AREA 84x84."""
-    gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
-    return cv2.resize(gray, (FRAME, FRAME), interpolation=cv2.INTER_AREA)
+    """The reference preprocessing: RGB uint8 [H, W, 3] -> gray -> INTER_AREA 84x84 (the default
+    observation contract, :mod:`vkd_env.contract`)."""
+    from vkd_env.contract import DEFAULT
+
+    return DEFAULT.frame(rgb, "rgb8")
 
 
 # ----------------------------------------------------------------------------- primitives

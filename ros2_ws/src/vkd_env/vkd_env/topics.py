@@ -13,6 +13,10 @@ from sensor_msgs.msg import Image
 
 OBS_TOPIC, ACTION_TOPIC, EPISODE_TOPIC, RESET_SERVICE = "/vkd/observation", "/vkd/action", "/vkd/episode", "/vkd/reset"
 TRANSITION_TOPIC = "/vkd/transition"
+# single camera-like frames (env_node publish:=frames, camera_node); their compressed form on IMAGE_TOPIC + "/compressed".
+# Same QoS as observations (OBS_QOS / OBS_SUB_QOS): a late head still gets the frame it must answer.
+IMAGE_TOPIC = "/vkd/image"
+COMPRESSED_SUFFIX = "/compressed"
 TRANSITION_FIELDS = ["reward", "terminated", "truncated", "episode", "t"]
 OBS_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST,
                      durability=DurabilityPolicy.TRANSIENT_LOCAL)

@@ -4,6 +4,9 @@ A file is a dict ``{"format": "vkd-policy-1", "metadata": <JSON string>, "head":
 "encoder": state_dict (teachers only)}``. Metadata: ``head`` (teacher|d512|...), ``n_actions``,
 ``env_id``, ``encoder_sha256`` (of the frozen encoder it was trained on), ``preprocess``,
 ``config`` (the training configuration), ``vkd_version``; heads also name their ``teacher``.
+``observation`` is the observation contract (:mod:`vkd_env.contract`, how a raw frame becomes the
+input); a checkpoint written before it existed gets the default contract with its ``preprocess``
+(:func:`contract`).
 
 A teacher checkpoint carries the frozen encoder f_T and its linear policy layer. A distilled head
 checkpoint carries only the head and the hash of the encoder it needs; it is composed with its
@@ -21,6 +24,7 @@ from typing import Any
 
 import torch
 
+from vkd_env.contract import DEFAULT, ObservationContract
 from vkd_env.errors import VkdError
 from vkd_policy.encoder import state_sha256
 
@@ -107,7 +111,24 @@ def _metadata(path: Path, raw) -> dict[str, Any]:
     for key in ("teacher", "preprocess"):
         if key in meta and not isinstance(meta[key], str):
             raise VkdError(f"{path}: metadata {key}={meta[key]!r} is not a string", FIX)
+    try:
+        contract(meta)
+    except (VkdError, TypeError) as error:
+        raise VkdError(f"{path}: metadata observation: {error}", FIX) from None
     return meta
+
+
+def contract(meta: dict[str, Any]) -> ObservationContract:
+    """The observation contract of a checkpoint's metadata (the default one for older checkpoints)."""
+    import dataclasses
+
+    preprocess = meta.get("preprocess", "scale")
+    if meta.get("observation") is None:
+        return dataclasses.replace(DEFAULT, value=preprocess)
+    found = ObservationContract.from_dict(meta["observation"])
+    if "preprocess" in meta and found.value != preprocess:
+        raise VkdError(f"its contract's value={found.value!r} disagrees with preprocess={preprocess!r}")
+    return found
 
 
 def _check_zip(path: Path) -> None:

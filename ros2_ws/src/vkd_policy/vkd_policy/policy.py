@@ -27,6 +27,7 @@ class Policy(nn.Module):
         self.encoder = freeze(encoder)
         self.head = head.eval()
         self.metadata = metadata
+        self.contract = checkpoint.contract(metadata)  # how raw frames become this policy's input
         self.device = torch.device(device)
         self.to(self.device)
 
@@ -41,8 +42,8 @@ class Policy(nn.Module):
         x = torch.as_tensor(obs, device=self.device)
         if x.dim() == 3:
             x = x[None]
-        if x.shape[1:] != (4, 84, 84):
-            raise VkdError(f"observations must be [B, 4, 84, 84] uint8, got {tuple(x.shape)}")
+        if x.shape[1:] != self.contract.shape:
+            raise VkdError(f"observations must be [B, {', '.join(map(str, self.contract.shape))}] uint8, got {tuple(x.shape)}")
         return x
 
     @torch.no_grad()
@@ -95,7 +96,14 @@ def load_policy(path: str | Path, teacher: str | Path | None = None, backend: st
             raise VkdError(f"{path} ({meta['env_id']}, {meta['n_actions']} actions) does not fit teacher {teacher_path} "
                            f"({tckpt.metadata['env_id']}, {tckpt.metadata['n_actions']} actions)", "use the matching teacher")
         encoder = _encoder_from(tckpt)
-        meta = {**meta, "preprocess": tckpt.metadata.get("preprocess", "scale")}
+        teacher_contract = checkpoint.contract(tckpt.metadata)
+        if meta.get("observation") is not None and checkpoint.contract(meta) != teacher_contract:
+            raise VkdError(f"{path} was distilled for observations {meta['observation']}, its teacher {teacher_path} "
+                           f"takes {teacher_contract.to_dict()}", "compose the head with the teacher it was distilled from")
+        meta = {**meta, "preprocess": tckpt.metadata.get("preprocess", "scale"), "observation": teacher_contract.to_dict()}
+    if checkpoint.contract(meta).shape != (4, 84, 84):
+        raise VkdError(f"{path}: its observation contract asks for {checkpoint.contract(meta).shape}, the NatureCNN "
+                       "encoder takes (4, 84, 84)", "re-create the checkpoint")
     head = make_head(meta["head"], int(meta["n_actions"]), backend=backend)
     try:
         head.load_state_dict(ckpt.head)
@@ -107,16 +115,22 @@ def load_policy(path: str | Path, teacher: str | Path | None = None, backend: st
 
 
 def save_teacher(path, encoder: NatureCNN, head: nn.Module, env_id: str, config: dict) -> Path:
+    import dataclasses
+
+    observation = dataclasses.replace(checkpoint.DEFAULT, value=encoder.preprocess).to_dict()
     return checkpoint.save(path, {"head": "teacher", "n_actions": head.action_net.out_features, "env_id": env_id,
-                                  "preprocess": encoder.preprocess, "config": config},
+                                  "preprocess": encoder.preprocess, "observation": observation, "config": config},
                            head.state_dict(), encoder.state_dict())
 
 
 def save_head(path, head_name: str, head: nn.Module, n_actions: int, env_id: str, encoder_sha256: str,
-              teacher: str, config: dict) -> Path:
-    return checkpoint.save(path, {"head": head_name, "n_actions": n_actions, "env_id": env_id,
-                                  "encoder_sha256": encoder_sha256, "teacher": teacher, "config": config},
-                           head.state_dict())
+              teacher: str, config: dict, observation: dict | None = None) -> Path:
+    """``observation``: the teacher's contract (``Policy.contract.to_dict()``); it travels with the head."""
+    meta = {"head": head_name, "n_actions": n_actions, "env_id": env_id, "encoder_sha256": encoder_sha256,
+            "teacher": teacher, "config": config}
+    if observation is not None:
+        meta["observation"] = observation
+    return checkpoint.save(path, meta, head.state_dict())
 
 
 __all__ = ["Policy", "load_policy", "save_teacher", "save_head", "state_sha256"]

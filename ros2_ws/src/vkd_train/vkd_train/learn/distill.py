@@ -185,9 +185,9 @@ def distill(cfg: dict, progress: bool = True) -> dict:
         return {"epoch": epoch, "mean": r["mean"], "std": r["std"], "returns": r["returns"],
                 "seconds": time.perf_counter() - t0}
 
-    def save(name: str) -> None:
+    def save(name: str) -> None:  # the teacher named relative to the checkout when inside it (a clone elsewhere loads it)
         save_head(out / name, cfg["head"], head, n_actions, teacher.metadata["env_id"],
-                  teacher.metadata["encoder_sha256"], str(teacher_path), cfg)
+                  teacher.metadata["encoder_sha256"], _portable(teacher_path), cfg, observation=teacher.contract.to_dict())
 
     bar = None
     if progress:
@@ -277,3 +277,14 @@ def run(args: argparse.Namespace) -> int:
           + (f", {100 * r['quantum_fraction']:.1f}% in the circuit simulation" if r["quantum_seconds"] else "")
           + f"; wrote {cfg['out']}/result.json")
     return 0
+
+
+def _portable(path) -> str:
+    """``path`` relative to the vkd checkout if it lies inside it, else absolute."""
+    from vkd_policy.paths import repo_root
+
+    path = Path(path).resolve()
+    try:
+        return str(path.relative_to(repo_root()))
+    except ValueError:
+        return str(path)

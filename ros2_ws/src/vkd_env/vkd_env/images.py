@@ -1,0 +1,138 @@
+"""Camera frames as ROS messages: ``sensor_msgs/Image`` and ``sensor_msgs/CompressedImage``, both ways.
+
+Pure functions (no node): ``env_node`` and ``camera_node`` publish frames with :func:`frame_to_image`
+and :func:`frame_to_compressed`; ``head_node``'s ``frames`` input reads them back with
+:func:`image_to_array` / :func:`compressed_to_array` and turns them into the policy's input with the
+checkpoint's observation contract (:mod:`vkd_env.contract`, the one implementation of that step).
+
+Every reader checks sizes before it touches or allocates anything: an unknown encoding, a 0x0
+image, a frame of :data:`~vkd_env.contract.MAX_PIXELS` pixels or more, ``step < width * channels``,
+data shorter than ``step * height``, and compressed bytes that do not decode (or that declare a size
+over the limit in their header, checked before decoding) raise ``ValueError`` whose message starts
+with the kind (``encoding``, ``size``, ``step``, ``data``, ``compressed``), for the node's counters.
+"""
+from __future__ import annotations
+
+import struct
+
+import numpy as np
+from sensor_msgs.msg import CompressedImage, Image
+
+from vkd_env.contract import ENCODINGS, MAX_PIXELS
+from vkd_env.topics import ns_to_stamp
+
+KINDS = ("encoding", "size", "step", "data", "compressed")
+
+
+def frame_to_image(frame: np.ndarray, encoding: str, stamp_ns: int, frame_id: str) -> Image:
+    """uint8 [H, W] (mono8/8UC1) or [H, W, C] in ``encoding`` -> ``sensor_msgs/Image``."""
+    channels = ENCODINGS[encoding][0]
+    frame = np.ascontiguousarray(frame, dtype=np.uint8)
+    if frame.ndim == 2:
+        frame = frame[:, :, None]
+    if frame.ndim != 3 or frame.shape[2] != channels:
+        raise ValueError(f"size {frame.shape} does not fit {encoding}")
+    msg = Image(encoding=encoding, height=int(frame.shape[0]), width=int(frame.shape[1]), is_bigendian=0,
+                step=int(frame.shape[1] * channels))
+    msg.header.stamp = ns_to_stamp(stamp_ns)
+    msg.header.frame_id = frame_id
+    msg.data = frame.tobytes()
+    return msg
+
+
+def frame_to_compressed(frame: np.ndarray, encoding: str, stamp_ns: int, frame_id: str, fmt: str = "png",
+                        jpeg_quality: int = 95) -> CompressedImage:
+    """A frame compressed as ``png`` (lossless) or ``jpeg``; ``format`` is ``"<encoding>; <fmt> compressed
+    bgr8"`` (image_transport's wording) for colour frames and ``"mono8; <fmt> compressed mono8"`` for grey."""
+    import cv2
+
+    frame = np.ascontiguousarray(frame, dtype=np.uint8)
+    channels = ENCODINGS[encoding][0]
+    if channels == 1:
+        pixels, packed = frame.reshape(frame.shape[0], frame.shape[1]), "mono8"
+    else:
+        to_bgr = {"rgb8": cv2.COLOR_RGB2BGR, "8UC3": cv2.COLOR_RGB2BGR, "bgr8": None, "rgba8": cv2.COLOR_RGBA2BGR,
+                  "bgra8": cv2.COLOR_BGRA2BGR}[encoding]
+        pixels, packed = (frame if to_bgr is None else cv2.cvtColor(frame, to_bgr)), "bgr8"
+    ext, params = (".png", [cv2.IMWRITE_PNG_COMPRESSION, 1]) if fmt == "png" else (
+        ".jpg", [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)])
+    ok, buf = cv2.imencode(ext, pixels, params)
+    if not ok:
+        raise ValueError(f"compressed: OpenCV could not encode a {frame.shape} frame as {fmt}")
+    msg = CompressedImage(format=f"{encoding if channels > 1 else 'mono8'}; {fmt} compressed {packed}")
+    msg.header.stamp = ns_to_stamp(stamp_ns)
+    msg.header.frame_id = frame_id
+    msg.data = buf.tobytes()
+    return msg
+
+
+def _check_size(height: int, width: int) -> None:
+    if height < 1 or width < 1:
+        raise ValueError(f"size {width}x{height}: an empty image")
+    if height * width >= MAX_PIXELS:
+        raise ValueError(f"size {width}x{height} is {height * width} pixels, over the limit of {MAX_PIXELS}")
+
+
+def image_to_array(msg: Image) -> tuple[np.ndarray, str]:
+    """``sensor_msgs/Image`` -> (uint8 [H, W, C] view of its data, encoding); ``ValueError`` by kind."""
+    if msg.encoding not in ENCODINGS:
+        raise ValueError(f"encoding {msg.encoding!r} is not supported (use one of {', '.join(ENCODINGS)})")
+    channels = ENCODINGS[msg.encoding][0]
+    height, width, step = int(msg.height), int(msg.width), int(msg.step)
+    _check_size(height, width)
+    if step < width * channels:
+        raise ValueError(f"step {step} is less than width x channels = {width * channels}")
+    if len(msg.data) < step * height:
+        raise ValueError(f"data length {len(msg.data)} is shorter than step x height = {step * height}")
+    if msg.is_bigendian not in (0, 1, False, True):
+        raise ValueError(f"data: is_bigendian={msg.is_bigendian!r}")
+    raw = np.frombuffer(msg.data, dtype=np.uint8, count=step * height).reshape(height, step)
+    return raw[:, :width * channels].reshape(height, width, channels), msg.encoding
+
+
+def _declared_size(data: bytes) -> tuple[int, int] | None:
+    """(height, width) from a PNG or JPEG header, or None if neither (then OpenCV decides)."""
+    if data[:8] == b"\x89PNG\r\n\x1a\n":
+        if len(data) < 24 or data[12:16] != b"IHDR":
+            raise ValueError("compressed: a PNG without its IHDR header")
+        width, height = struct.unpack(">II", data[16:24])
+        return height, width
+    if data[:2] == b"\xff\xd8":
+        k = 2
+        while k + 4 <= len(data):
+            if data[k] != 0xFF:
+                raise ValueError("compressed: a damaged JPEG (marker expected)")
+            marker = data[k + 1]
+            if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
+                k += 2
+                continue
+            length = struct.unpack(">H", data[k + 2:k + 4])[0]
+            if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
+                if k + 9 > len(data):
+                    break
+                height, width = struct.unpack(">HH", data[k + 5:k + 9])
+                return height, width
+            k += 2 + length
+        raise ValueError("compressed: a JPEG without a frame header")
+    return None
+
+
+def compressed_to_array(msg: CompressedImage) -> tuple[np.ndarray, str]:
+    """``sensor_msgs/CompressedImage`` (png or jpeg) -> (uint8 [H, W, C], encoding of the pixels)."""
+    import cv2
+
+    data = bytes(msg.data)
+    if not data:
+        raise ValueError("compressed: no data")
+    declared = _declared_size(data)
+    if declared is None:
+        raise ValueError(f"compressed: neither PNG nor JPEG (format {msg.format!r})")
+    _check_size(*declared)
+    pixels = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+    if pixels is None:
+        raise ValueError(f"compressed: OpenCV cannot decode these {len(data)} bytes (format {msg.format!r})")
+    if pixels.dtype != np.uint8:
+        raise ValueError(f"compressed: {pixels.dtype} pixels, only 8-bit images are supported")
+    if pixels.ndim == 2:
+        return pixels[:, :, None], "mono8"
+    return pixels, {3: "bgr8", 4: "bgra8"}.get(pixels.shape[2], "?")

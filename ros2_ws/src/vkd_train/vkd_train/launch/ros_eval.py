@@ -25,13 +25,14 @@ class RosLoop:
 
     def __init__(self, env: str, head: str, teacher: str | Path, head_checkpoint: str | Path | None = None,
                  seed: int = 0, episodes: int = 0, domain: int | None = None, backend: str = "fused",
-                 attach=None, env_params: dict | None = None):
+                 attach=None, env_params: dict | None = None, head_params: dict | None = None):
         """``attach(node)``, if given, is called with the listener node before any process starts (to add
         subscriptions of one's own, e.g. a per-step trace); its result is kept as ``self.attached``. With
         a listener attached, the loop restarts the episode (``/vkd/reset``) once the listener has matched
         the head as well, so every step from ``self.first_episode`` on is seen whole (a DDS volatile
         writer does not resend to a reader that matched late, and an episode can end before discovery does).
-        ``env_params`` are more ``env_node`` parameters (e.g. ``{"resend_s": 30.0}``)."""
+        ``env_params`` are more ``env_node`` parameters (e.g. ``{"resend_s": 30.0}``), ``head_params`` more
+        ``head_node`` ones (e.g. ``{"input": "frames"}``)."""
         import rclpy
         from diagnostic_msgs.msg import DiagnosticArray
         from rclpy.node import Node
@@ -47,6 +48,7 @@ class RosLoop:
                      "-p", f"backend:={backend}"]
         if head_checkpoint:
             head_args += ["-p", f"head_checkpoint:={head_checkpoint}"]
+        head_args += [a for k, v in (head_params or {}).items() for a in ("-p", f"{k}:={v}")]
         self.head_cmd = [ros2_command(), "run", "vkd_policy", "head_node", "--ros-args", *head_args]
         self.env_cmd = [ros2_command(), "run", "vkd_env", "env_node", "--ros-args", "-p", f"env:={env}",
                         "-p", f"seed:={seed}", "-p", f"episodes:={episodes}",

@@ -72,16 +72,17 @@ def observation_sha256(obs: np.ndarray) -> str:
     return hashlib.sha256(np.ascontiguousarray(obs, dtype=np.uint8).tobytes()).hexdigest()
 
 
-def trace(policy, env: str, episodes: int, seed: int = 0, first: int = 0) -> list[dict]:
+def trace(policy, env: str, episodes: int, seed: int = 0, first: int = 0, renderer: str = "fast") -> list[dict]:
     """Every step of greedy episodes ``first .. first + episodes - 1``, one env stepped one by one as
     ``env_node`` steps it (episode k seeded ``seed + k``): episode, t, observation hash, logits, action
-    and reward.
+    and reward. ``renderer="gymnasium"`` draws with gymnasium's own renderer (as env_node does when it
+    publishes full-size frames).
 
     The per-step reference that every other route (ROS, a bag replay) is compared with.
     """
     from vkd_env.envs import MAX_STEPS, PixelEnv
 
-    pixel_env = PixelEnv(env)
+    pixel_env = PixelEnv(env, renderer=renderer)
     steps = []
     for episode in range(first, first + episodes):
         obs, _ = pixel_env.reset(seed=seed + episode)

@@ -15,11 +15,12 @@ setup(
     zip_safe=False,
     maintainer="vkd developers",
     maintainer_email="dev@vkd.invalid",
-    description="Pixel environments and env_node",
+    description="Pixel environments, env_node and camera_node",
     license="Apache-2.0",
     entry_points={
         "console_scripts": [
             "env_node = vkd_env.env_node:main",
+            "camera_node = vkd_env.camera_node:main",
         ],
     },
 )

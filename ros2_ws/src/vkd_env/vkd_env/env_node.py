@@ -14,6 +14,12 @@ Topic contract (names and QoS in :mod:`vkd_env.topics`; ``docs/topics.md`` has t
   is sent again once, ``REMATCH_GRACE_S`` later, if still unanswered (counted as ``rematched``): DDS
   matches the two directions of a pair separately, so a policy can receive the observation and answer
   before this node's reader has matched its writer, and that first answer is lost.
+* ``/vkd/image`` (``sensor_msgs/Image``, published with ``publish:=frames|both``): the step's newest
+  frame alone, like a camera: ``frame_format:=mono8`` (default) the env's newest 84x84 grey frame
+  (``obs[-1]``), ``rgb8`` the full-size render (600x400 CartPole, 500x500 Acrobot). Same stamp, frame
+  id and QoS as the stacked observation, and re-sent with it; ``compressed:=true`` adds its lossless
+  PNG form on ``/vkd/image/compressed`` (``sensor_msgs/CompressedImage``). Made by
+  :mod:`vkd_env.images`; ``docs/cameras.md`` has the modes.
 * ``/vkd/action`` (``sensor_msgs/Joy``, subscribed): ``buttons[0]`` is the action,
   ``axes`` may carry the logits; ``header.stamp`` must equal the observation's stamp.
   Reliable, volatile, keep all.
@@ -33,6 +39,13 @@ Modes: ``lockstep`` (default) publishes an observation, waits for the action who
 answers it, then steps: it never advances without an action and never applies a stale
 one. ``realtime`` steps at ``rate_hz`` holding the last valid action; late ticks are
 counted as missed deadlines.
+
+What is published per step (``publish``): ``stacked`` (default) the observation only, ``frames`` the
+frame (and its compressed form) only, ``both`` all of them with one stamp. The lockstep is the same in
+every mode: an action answers whatever it saw by that stamp. ``rgb8`` frames exist only from
+gymnasium's own renderer, so ``frame_format:=rgb8`` renders with it whatever ``renderer`` says (logged
+at start), and the stacked observations then come from the same render as the frames. ``frame_format``
+and ``compressed`` need frames to publish: with ``publish:=stacked`` a non-default value is refused.
 """
 from __future__ import annotations
 
@@ -46,19 +59,22 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.duration import Duration
 from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.node import Node
-from sensor_msgs.msg import Image, JointState, Joy
+from sensor_msgs.msg import CompressedImage, Image, JointState, Joy
 from std_srvs.srv import Trigger
 
 from vkd_env.envs import ENV_IDS, MAX_STEPS, PixelEnv
 from vkd_env.errors import VkdError
-from vkd_env.spin import declare_checked, one_line, publish_status, spin_until
-from vkd_env.topics import (ACTION_QOS, ACTION_TOPIC, EPISODE_QOS, EPISODE_TOPIC, OBS_QOS, OBS_TOPIC, RESET_SERVICE,
-                            TRANSITION_FIELDS, TRANSITION_TOPIC, ns_to_stamp, observation_to_image, stamp_to_ns)
+from vkd_env.images import frame_to_compressed, frame_to_image
+from vkd_env.spin import declare_checked, ignore_stop_signals, init_with_stop_flag, one_line, publish_status, spin_until
+from vkd_env.topics import (ACTION_QOS, ACTION_TOPIC, COMPRESSED_SUFFIX, EPISODE_QOS, EPISODE_TOPIC, IMAGE_TOPIC,
+                            OBS_QOS, OBS_TOPIC, RESET_SERVICE, TRANSITION_FIELDS, TRANSITION_TOPIC, ns_to_stamp,
+                            observation_to_image, stamp_to_ns)
 
 # after a new action publisher matched: how long an answer already on its way gets before the pending
 # observation goes out again (long enough that a head that heard it answers first, so no duplicate)
 REMATCH_GRACE_S = 0.5
-CHOICES = {"env": tuple(ENV_IDS), "mode": ("lockstep", "realtime"), "renderer": ("fast", "gymnasium")}
+CHOICES = {"env": tuple(ENV_IDS), "mode": ("lockstep", "realtime"), "renderer": ("fast", "gymnasium"),
+           "publish": ("stacked", "frames", "both"), "frame_format": ("mono8", "rgb8")}
 # (name, default, description, limits): every parameter typed and bounded; read-only (fixed at start)
 PARAMETERS = (
     ("env", "cartpole", "environment", dict(choices=CHOICES["env"])),
@@ -70,7 +86,49 @@ PARAMETERS = (
     ("resend_s", 1.0, "lockstep: publish the pending observation again after this long without its action "
                       "(a policy that lost it answers then); a wait this long is reported as a pause (s, > 0)",
      dict(low=0.01, high=3600.0)),
+    ("publish", "stacked", "what each step publishes: stacked (the 4-frame observation), frames (the newest frame "
+                           "alone, like a camera, on /vkd/image) or both (one stamp)",
+     dict(choices=CHOICES["publish"])),
+    ("frame_format", "mono8", "frames: mono8 (the newest 84x84 grey frame) or rgb8 (the full-size render; "
+                              "uses gymnasium's renderer)", dict(choices=CHOICES["frame_format"])),
+    ("compressed", False, "frames: also publish each frame PNG-compressed on /vkd/image/compressed", {}),
 )
+
+
+def served_topics(publish: str, compressed: bool) -> dict[str, type]:
+    """The topics a ``publish`` mode serves, with their message types (all with ``OBS_QOS``)."""
+    topics: dict[str, type] = {} if publish == "frames" else {OBS_TOPIC: Image}
+    if publish != "stacked":
+        topics[IMAGE_TOPIC] = Image
+        if compressed:
+            topics[IMAGE_TOPIC + COMPRESSED_SUFFIX] = CompressedImage
+    return topics
+
+
+def frame_messages(obs: np.ndarray, rgb: np.ndarray | None, stamp_ns: int, frame_id: str, *, stacked: bool,
+                   frame_format: str | None, compressed: bool) -> dict[str, Image | CompressedImage]:
+    """One step's messages by topic, all with the step's stamp and frame id: the stacked observation, the
+    frame (``mono8``: ``obs[-1]``; ``rgb8``: the full-size render ``rgb``) and its PNG form."""
+    msgs: dict[str, Image | CompressedImage] = {}
+    if stacked:
+        msgs[OBS_TOPIC] = observation_to_image(obs, stamp_ns, frame_id)
+    if frame_format is not None:
+        frame = obs[-1] if frame_format == "mono8" else rgb
+        msgs[IMAGE_TOPIC] = frame_to_image(frame, frame_format, stamp_ns, frame_id)
+        if compressed:
+            msgs[IMAGE_TOPIC + COMPRESSED_SUFFIX] = frame_to_compressed(frame, frame_format, stamp_ns, frame_id,
+                                                                        fmt="png")
+    return msgs
+
+
+def _check_frame_options(p: dict) -> None:
+    """``frame_format`` and ``compressed`` describe frames: refused (by name) where none are published."""
+    if p["publish"] != "stacked":
+        return
+    for name, default in (("frame_format", "mono8"), ("compressed", False)):
+        if p[name] != default:
+            raise VkdError(f"parameter {name}={p[name]!r} has no effect with publish:=stacked (no frames are "
+                           "published)", f"add -p publish:=frames (or both), or leave {name} out")
 
 
 class EnvNode(Node):
@@ -78,11 +136,19 @@ class EnvNode(Node):
         super().__init__("env_node")
         p = {name: declare_checked(self, name, default, description, read_only=True, **limits)
              for name, default, description, limits in PARAMETERS}
+        _check_frame_options(p)
         self.env_name, self.seed, self.episodes, self.mode = p["env"], int(p["seed"]), int(p["episodes"]), p["mode"]
-        self.env = PixelEnv(self.env_name, renderer=p["renderer"])
+        self.publish_mode, self.compressed = p["publish"], bool(p["compressed"])
+        self.frame_format = None if self.publish_mode == "stacked" else p["frame_format"]
+        rgb = self.frame_format == "rgb8"  # full-size frames exist only from gymnasium's renderer
+        self.renderer = "gymnasium" if rgb else p["renderer"]
+        self.env = PixelEnv(self.env_name, renderer=self.renderer, render_mode="rgb_array" if rgb else None)
         self.n_actions = int(self.env.action_space.n)
 
-        self.obs_pub = self.create_publisher(Image, OBS_TOPIC, OBS_QOS)
+        # one publisher per topic this mode serves; a step's messages go out (and are re-sent) together
+        self.pubs = {topic: self.create_publisher(kind, topic, OBS_QOS)
+                     for topic, kind in served_topics(self.publish_mode, self.compressed).items()}
+        self.pending_msgs: dict[str, Image | CompressedImage] = {}
         self.episode_pub = self.create_publisher(DiagnosticArray, EPISODE_TOPIC, EPISODE_QOS)
         self.transition_pub = self.create_publisher(JointState, TRANSITION_TOPIC, EPISODE_QOS)
         self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
@@ -111,8 +177,12 @@ class EnvNode(Node):
             self.create_timer(self.period, self._on_tick)
         self.create_timer(1.0, self._publish_diagnostics)
         self.create_timer(min(0.25, self.resend_s / 2), self._on_watchdog)
+        frames = f" + {self.frame_format} frames{' (+ PNG)' if self.compressed else ''}" if self.frame_format else ""
         self.get_logger().info(f"serving {ENV_IDS[self.env_name]} in {self.mode} mode, seed {self.seed}, "
-                               f"episodes {self.episodes or 'forever'}")
+                               f"episodes {self.episodes or 'forever'}; publishing {self.publish_mode}{frames}")
+        if rgb:
+            self.get_logger().info("frame_format rgb8: rendering with gymnasium's renderer (the renderer parameter is "
+                                   "not used), so the stacked observations come from the same render as the frames")
 
     # --------------------------------------------------------------------- episode flow
     def _new_stamp(self) -> int:
@@ -129,8 +199,16 @@ class EnvNode(Node):
     def _publish_obs(self, obs: np.ndarray) -> None:
         self.pending = self._new_stamp()
         self.published_at = self.sent_at = time.monotonic()
-        self.pending_msg = observation_to_image(obs, self.pending, f"vkd/{self.env_name}/{self.episode}/{self.t}")
-        self.obs_pub.publish(self.pending_msg)
+        rgb = self.env.render() if self.frame_format == "rgb8" else None  # the render behind obs[-1], kept by the env
+        self.pending_msgs = frame_messages(obs, rgb, self.pending, f"vkd/{self.env_name}/{self.episode}/{self.t}",
+                                           stacked=self.publish_mode != "frames", frame_format=self.frame_format,
+                                           compressed=self.compressed)
+        self._send_pending()
+
+    def _send_pending(self) -> None:
+        """Publish the pending step's messages (again, for a resend: same stamp, same bytes)."""
+        for topic, msg in self.pending_msgs.items():
+            self.pubs[topic].publish(msg)
 
     def _on_action_matched(self, info) -> None:
         """A policy's action writer matched: an answer it sent before this may be lost (see module doc)."""
@@ -145,7 +223,7 @@ class EnvNode(Node):
         if self._rematch is not None and now >= self._rematch[0]:
             if self._rematch[1] == self.pending:  # still unanswered since the new writer matched
                 self.counts["rematched"] += 1
-                self.obs_pub.publish(self.pending_msg)
+                self._send_pending()
             self._rematch = None
         if now - self.sent_at >= self.resend_s:
             self.counts["resent"] += 1
@@ -153,7 +231,7 @@ class EnvNode(Node):
             if self.counts["resent"] == 1 or self.counts["resent"] % 10 == 0:
                 self.get_logger().warning(f"no action for observation {self.pending} after {now - self.published_at:.1f} s; "
                                           "waiting (is a policy running?), observation sent again")
-            self.obs_pub.publish(self.pending_msg)
+            self._send_pending()
 
     def _step(self, action: int) -> None:
         waited = time.monotonic() - self.published_at
@@ -247,12 +325,13 @@ class EnvNode(Node):
         response.success, response.message = True, f"episode {self.episode} started (seed {self.seed + self.episode})"
         return response
 
-    def linger(self, spin_s: float = 1.0, ack_s: float = 5.0) -> None:
+    def linger(self, spin_s: float = 1.0, ack_s: float = 5.0, stop=None) -> None:
         """After the last episode: final diagnostics, a moment for late subscribers, then wait (bounded)
         until every reliable subscriber has acknowledged the episode results and transitions."""
         self._publish_diagnostics()
         end = time.monotonic() + spin_s
-        if spin_until(self, lambda: time.monotonic() > end, period=0.05):
+        stopped = (lambda: False) if stop is None else stop.is_set
+        if spin_until(self, lambda: time.monotonic() > end or stopped(), period=0.05) or stopped():
             return
         for pub in (self.episode_pub, self.transition_pub):
             if not pub.wait_for_all_acked(Duration(seconds=ack_s)):
@@ -267,26 +346,32 @@ class EnvNode(Node):
                   "mean_wait_ms": f"{1000 * self.wait_s / max(self.counts['steps'], 1):.3f}",
                   "wait_p50_ms": f"{np.percentile(waits, 50):.3f}", "wait_p99_ms": f"{np.percentile(waits, 99):.3f}",
                   "longest_pause_s": f"{self.longest_pause_s:.2f}",
-                  **{k: str(v) for k, v in self.counts.items()}, "mode": self.mode, "env": ENV_IDS[self.env_name]}
+                  **{k: str(v) for k, v in self.counts.items()}, "mode": self.mode, "env": ENV_IDS[self.env_name],
+                  "publish": self.publish_mode, "frame_format": self.frame_format or "none", "renderer": self.renderer}
         rejected = self.counts["stale"] + self.counts["out_of_range"] + self.counts["malformed"]
         publish_status(self, self.diag_pub, "vkd/env_node", DiagnosticStatus.WARN if rejected else DiagnosticStatus.OK,
                        f"{rejected} rejected actions" if rejected else "ok", values)
 
 
 def main(args: list[str] | None = None) -> int:
-    rclpy.init(args=args)
+    # SIGINT/SIGTERM only set `stop` (rclpy's handlers would shut the context down under a running
+    # callback, whose publish then fails with a FATAL line); the context ends after spinning stopped
+    stop = init_with_stop_flag(args)
     try:
         node = EnvNode()
     except VkdError as error:  # a bad parameter: one line naming it, no traceback
         print(f"env_node: error: {one_line(error)}", file=sys.stderr)
         rclpy.try_shutdown()
+        ignore_stop_signals()
         return 2
     try:
-        if not spin_until(node, lambda: node.done):
-            node.linger()
+        spin_until(node, lambda: node.done or stop.is_set())
+        if node.done and not stop.is_set():
+            node.linger(stop=stop)
     finally:
         node.destroy_node()
         rclpy.try_shutdown()
+        ignore_stop_signals()
     return 0
 
 

@@ -2,21 +2,37 @@
 
 ``ros2 run vkd_policy head_node --ros-args -p head:=angle``
 
-* subscribes ``/vkd/observation`` (``sensor_msgs/Image``, 8UC4 84x84, see env_node) and publishes
-  for each valid one a ``sensor_msgs/Joy`` on ``/vkd/action``: ``header.stamp`` = the observation's
-  stamp, ``header.frame_id`` = the head serving, ``axes`` = the logits, ``buttons`` = [argmax];
+* ``input:=stacked`` (default): subscribes ``/vkd/observation`` (``sensor_msgs/Image``, 8UC4 84x84,
+  see env_node) and publishes for each valid one a ``sensor_msgs/Joy`` on ``/vkd/action``:
+  ``header.stamp`` = the observation's stamp, ``header.frame_id`` = the head serving, ``axes`` = the
+  logits, ``buttons`` = [argmax];
+* ``input:=frames``: subscribes single camera frames on ``image_topic`` (``sensor_msgs/Image``: mono8,
+  8UC1, rgb8, 8UC3, bgr8, rgba8, bgra8, any size from 8x8 to below ``MAX_PIXELS``) and on
+  ``image_topic + "/compressed"`` (``sensor_msgs/CompressedImage``, PNG or JPEG), converts each with
+  the checkpoint's observation contract (``policy.contract``), stacks them here and answers each
+  frame as above, stamped with the frame's stamp. The stack restarts (reset padding, as after an env
+  reset) on the first frame, a new episode in an env_node frame id ``vkd/<env>/<episode>/<t>``, a
+  ``~/reset_stack`` call (``std_srvs/Trigger``), a stamp earlier than the last one, a stamp more
+  than ``stack_timeout_s`` after the last one (header stamps, not arrival times: a replayed stream
+  behaves as it was recorded), and a change of frame size or encoding (warned). A frame whose stamp
+  equals the last one's is a resend: answered again from the same stack, never pushed twice;
 * parameters: ``head`` (teacher|d512|d16|d8|angle|amplitude), ``env`` (cartpole|acrobot),
   ``teacher_checkpoint`` and ``head_checkpoint`` (empty: the shipped ``models/teachers/<env>_seed0.pt``
   and ``models/heads/<env>_seed0_<head>.pt``), ``backend`` (fused|default.qubit|lightning.qubit),
-  ``device`` (cpu|cuda), ``threads`` (torch CPU threads, default 1: the env runs beside it);
+  ``device`` (cpu|cuda), ``threads`` (torch CPU threads, default 1: the env runs beside it), ``input``
+  (stacked|frames), ``image_topic`` (default ``/vkd/image``), ``stack_timeout_s`` (default 1.0);
 * changing ``head`` (or a checkpoint, backend, device) at runtime loads the new policy inside the
   parameter callback, which the single-threaded executor never runs in the middle of a frame: the
   swap happens between two frames, no action dropped or doubled. A value that is invalid or whose
   checkpoint does not load is refused with the reason and the old head keeps serving;
-* a malformed observation (wrong encoding, size or data length) is counted, logged once per kind,
-  and gets no action; the node never dies on input;
+* a malformed observation (wrong encoding, size or data length) or frame (also: a step shorter than
+  a row, corrupt or oversized PNG/JPEG bytes) is counted by kind, logged once per kind, and gets no
+  action; the node never dies on input;
 * ``/diagnostics`` (1 Hz): per-frame latency p50/p99 (receive -> publish), frames, actions,
-  malformed counts, and what is missing while unconfigured.
+  malformed counts, stack restarts by reason (frames input), and what is missing while unconfigured;
+* SIGINT/SIGTERM only set a stop flag (``init_with_stop_flag``): the executor finishes the callback
+  it is in, the context is shut down only after spinning ends, so a stop never lands on a publish
+  with an invalid context; exit code 0, no traceback.
 
 Until its checkpoints exist the node starts *unconfigured*: it logs which checkpoint is missing and
 how to make it, reports the same on ``/diagnostics``, publishes nothing, keeps its parameters
@@ -24,28 +40,39 @@ queryable, and never crashes.
 """
 from __future__ import annotations
 
+import re
 import sys
 import time
 from collections import deque
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rcl_interfaces.msg import SetParametersResult
+from rclpy.exceptions import NameValidationException
 from rclpy.node import Node
-from sensor_msgs.msg import Image, Joy
+from sensor_msgs.msg import CompressedImage, Image, Joy
+from std_srvs.srv import Trigger
 
-from vkd_env.topics import ACTION_QOS, ACTION_TOPIC, OBS_SUB_QOS, OBS_TOPIC, image_to_observation
+from vkd_env.contract import FrameStack, ObservationContract
 from vkd_env.envs import ENV_IDS
 from vkd_env.errors import VkdError
-from vkd_env.spin import declare_checked, one_line, param_problem, publish_status, spin_until, try_publish
+from vkd_env.images import KINDS, compressed_to_array, image_to_array
+from vkd_env.spin import (declare_checked, ignore_stop_signals, init_with_stop_flag, one_line, param_problem,
+                          publish_status, spin_until, try_publish)
+from vkd_env.topics import (ACTION_QOS, ACTION_TOPIC, COMPRESSED_SUFFIX, IMAGE_TOPIC, OBS_SUB_QOS, OBS_TOPIC,
+                            image_to_observation, stamp_to_ns)
 from vkd_policy import paths
 
 HEADS = ("teacher", "d512", "d16", "d8", "angle", "amplitude")
 BACKENDS = ("fused", "default.qubit", "lightning.qubit")
 DEVICES = ("cpu", "cuda")
-CHOICES = {"head": HEADS, "backend": BACKENDS, "device": DEVICES, "env": paths.ENV_NAMES}
+INPUTS = ("stacked", "frames")
+TRANSPORTS = ("any", "raw", "compressed")
+CHOICES = {"head": HEADS, "backend": BACKENDS, "device": DEVICES, "env": paths.ENV_NAMES, "input": INPUTS,
+           "image_transport": TRANSPORTS}
 RELOAD = ("head", "env", "teacher_checkpoint", "head_checkpoint", "backend", "device")
 # (name, default, description, limits, read_only)
 PARAMETERS = (
@@ -56,6 +83,15 @@ PARAMETERS = (
     ("backend", "fused", "VQC simulator", dict(choices=BACKENDS), False),
     ("device", "cpu", "torch device", dict(choices=DEVICES), False),
     ("threads", 1, "torch CPU threads (the env runs beside it)", dict(low=1, high=256), True),
+    ("input", "stacked", "stacked: 8UC4 observations on /vkd/observation; frames: single camera frames on image_topic",
+     dict(choices=INPUTS), True),
+    ("image_topic", IMAGE_TOPIC, "frames input: the sensor_msgs/Image topic (its CompressedImage form on "
+     f"<image_topic>{COMPRESSED_SUFFIX})", {}, True),
+    ("image_transport", "any", "frames input: which topic to read, raw (image_topic), compressed "
+     f"(<image_topic>{COMPRESSED_SUFFIX}) or any (both: a frame is answered once, from the first copy)",
+     dict(choices=TRANSPORTS), True),
+    ("stack_timeout_s", 1.0, "frames input: frames whose header stamps are further apart restart the stack",
+     dict(low=0.001, high=3600.0), False),
 )
 SPECS = {name: (default, limits) for name, default, _, limits, _ in PARAMETERS}
 
@@ -94,27 +130,133 @@ def build_policy(cfg: dict):
     return policy
 
 
+# ------------------------------------------------------------------------- frames input
+#: Why the frame stack restarted (``stack_restarts_<reason>`` on /diagnostics), in the order checked:
+#: the first frame, a swap to a head with another observation contract, a ``~/reset_stack`` call, a
+#: new episode in the frame id, a stamp earlier than the last, a gap over ``stack_timeout_s``, a new
+#: frame size, a new encoding.
+RESTART_REASONS = ("first", "contract", "service", "episode", "backwards", "gap", "size")
+#: Frames with a side shorter than this are refused as ``size``: the contract would resize a 1x1
+#: frame to a uniform 84x84 one, which no policy was trained on (a broken camera, not an image).
+MIN_SIDE = 8
+_ENV_FRAME_ID = re.compile(r"vkd/([^/]+)/(\d+)/(\d+)", re.ASCII)
+#: (height, width, encoding) of a raw frame: a change mid-stream restarts the stack.
+Layout = tuple[int, int, str]
+#: A frame reader of :mod:`vkd_env.images`: message -> (uint8 [H, W, C], encoding), ValueError by kind.
+Reader = Callable[[Image | CompressedImage], tuple[np.ndarray, str]]
+
+
+def episode_of(frame_id: str) -> str | None:
+    """``"<env>/<episode>"`` of an env_node frame id ``vkd/<env>/<episode>/<t>``; None for any other id."""
+    match = _ENV_FRAME_ID.fullmatch(frame_id)
+    return f"{match[1]}/{match[2]}" if match else None
+
+
+def malformed_kind(error: Exception) -> str:
+    """The kind a frame reader's ``ValueError`` names first (``vkd_env.images.KINDS``), else ``other``."""
+    word = str(error).split(" ", 1)[0].rstrip(":")
+    return word if word in KINDS else "other"
+
+
+class FrameStream:
+    """The observation stack of a stream of single frames, and when it restarts (no ROS in here).
+
+    ``is_resend`` first (a resend is answered from :attr:`current` and never pushed), then
+    ``restart_reason`` for a new frame, then ``push`` with it.
+    """
+
+    def __init__(self, contract: ObservationContract, timeout_ns: int) -> None:
+        self.contract = contract
+        self.timeout_ns = timeout_ns
+        self.current: np.ndarray | None = None  # the stack after the last pushed frame
+        self.last_stamp: int | None = None
+        self.last_transport: str | None = None  # raw|compressed: the topic the last pushed frame came on
+        self.episode: str | None = None  # the last episode a frame id named
+        self.layout: Layout | None = None
+        self.reset_requested = False
+        self._stack = FrameStack(contract)
+
+    def is_resend(self, stamp_ns: int) -> bool:
+        """Whether a frame stamped ``stamp_ns`` is the last pushed frame sent again."""
+        return self.current is not None and stamp_ns == self.last_stamp
+
+    def is_other_transport_copy(self, stamp_ns: int, transport: str) -> bool:
+        """The last pushed frame arriving on the other topic (a publisher that sends raw and compressed,
+        as image_transport does): not a new frame, and not a resend to answer (that would answer twice)."""
+        return self.is_resend(stamp_ns) and transport != self.last_transport
+
+    def restart_reason(self, stamp_ns: int, episode: str | None, layout: Layout) -> str | None:
+        """Why a new frame restarts the stack (one of :data:`RESTART_REASONS`), or None if it is pushed."""
+        if self.current is None:
+            return "first"
+        if self.reset_requested:
+            return "service"
+        if episode is not None and self.episode is not None and episode != self.episode:
+            return "episode"
+        if stamp_ns < self.last_stamp:
+            return "backwards"
+        if stamp_ns - self.last_stamp > self.timeout_ns:
+            return "gap"
+        if layout[:2] != self.layout[:2]:
+            return "size"
+        # an encoding change alone (rgb8 raw and its PNG decoded as bgr8, a camera switching to mono8) is
+        # not a new stream: the contract turns every encoding of one picture into the same grey frame
+        return None
+
+    def push(self, frame: np.ndarray, stamp_ns: int, episode: str | None, layout: Layout, restart: bool,
+             transport: str = "raw") -> np.ndarray:
+        """Add a converted frame (``restart``: pad the stack with it); the new uint8 [stack, H, W]."""
+        self.current = self._stack.reset(frame) if restart else self._stack.push(frame)
+        self.last_stamp, self.layout, self.reset_requested = stamp_ns, layout, False
+        self.last_transport = transport
+        if episode is not None:
+            self.episode = episode
+        return self.current
+
+
 class HeadNode(Node):
-    """Subscribes to observations, publishes one stamped action (and logits) for each."""
+    """Subscribes to observations (or frames it stacks), publishes one stamped action (and logits) for each."""
 
     def __init__(self) -> None:
         super().__init__("head_node")
         for name, default, description, limits, read_only in PARAMETERS:  # a bad value: VkdError naming it
             declare_checked(self, name, default, description, read_only=read_only, **limits)
-        import torch
-
-        torch.set_num_threads(max(1, int(self.get_parameter("threads").value)))
+        self.input = str(self.get_parameter("input").value)
+        self.stack_timeout_s = float(self.get_parameter("stack_timeout_s").value)
         self.policy = None
         self.problem = ""
         self.counts = {"frames": 0, "actions": 0, "malformed": 0, "swaps": 0, "nonfinite_logits": 0, "publish_failed": 0}
         self.malformed_kinds: dict[str, int] = {}
+        self.restarts = dict.fromkeys(RESTART_REASONS, 0)
+        self.stream: FrameStream | None = None  # frames input: made for the serving policy's contract
         self.latency_ms: deque[float] = deque(maxlen=1000)
         self._action_pub = self.create_publisher(Joy, ACTION_TOPIC, ACTION_QOS)
         self._diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
-        self.create_subscription(Image, OBS_TOPIC, self._on_observation, OBS_SUB_QOS)
+        if self.input == "stacked":
+            self.create_subscription(Image, OBS_TOPIC, self._on_observation, OBS_SUB_QOS)
+        else:
+            self.counts["resends"] = 0
+            self.counts["other_transport_copies"] = 0
+            self._subscribe_frames(str(self.get_parameter("image_topic").value),
+                                   str(self.get_parameter("image_transport").value))
+        import torch  # after every parameter check: a refused value exits at once
+
+        torch.set_num_threads(max(1, int(self.get_parameter("threads").value)))
         self._configure(self._config())
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.create_timer(1.0, self._publish_diagnostics)
+
+    def _subscribe_frames(self, topic: str, transport: str) -> None:
+        """Subscribe raw and/or compressed frames on ``topic`` and serve ``~/reset_stack``; VkdError for a bad name."""
+        try:
+            if transport in ("any", "raw"):
+                self.create_subscription(Image, topic, self._on_image, OBS_SUB_QOS)
+            if transport in ("any", "compressed"):
+                self.create_subscription(CompressedImage, topic + COMPRESSED_SUFFIX, self._on_compressed, OBS_SUB_QOS)
+        except NameValidationException as error:
+            raise VkdError(f"parameter image_topic={topic!r} is not a valid topic name ({str(error).splitlines()[0]})",
+                           f"pass -p image_topic:=TOPIC, a ROS topic name (default {IMAGE_TOPIC!r})") from None
+        self.create_service(Trigger, "~/reset_stack", self._on_reset_stack)
 
     def _config(self, **override) -> dict:
         cfg = {name: self.get_parameter(name).value for name in RELOAD}
@@ -141,7 +283,9 @@ class HeadNode(Node):
                     return SetParametersResult(successful=False, reason=problem)
             if p.name in RELOAD:
                 changes[p.name] = p.value
+        timeout = next((float(p.value) for p in params if p.name == "stack_timeout_s"), None)
         if not changes:
+            self._set_stack_timeout(timeout)
             return SetParametersResult(successful=True)
         cfg = self._config(**changes)
         try:
@@ -151,15 +295,22 @@ class HeadNode(Node):
             self.get_logger().warning(f"refused {changes}: {reason}")
             return SetParametersResult(successful=False, reason=reason)
         self.policy, self.problem = policy, ""
+        self._set_stack_timeout(timeout)
         self.counts["swaps"] += 1
         self.get_logger().info(f"now serving head {cfg['head']} (backend {cfg['backend']}, {cfg['device']})")
         return SetParametersResult(successful=True)
 
-    def _malformed(self, kind: str, detail: str) -> None:
+    def _set_stack_timeout(self, seconds: float | None) -> None:
+        if seconds is not None:
+            self.stack_timeout_s = seconds
+            if self.stream is not None:
+                self.stream.timeout_ns = round(seconds * 1e9)
+
+    def _malformed(self, kind: str, detail: str, what: str = "observation") -> None:
         self.counts["malformed"] += 1
         self.malformed_kinds[kind] = self.malformed_kinds.get(kind, 0) + 1
         if self.malformed_kinds[kind] == 1:
-            self.get_logger().warning(f"malformed observation ({kind}): {detail}; no action sent (logged once per kind)")
+            self.get_logger().warning(f"malformed {what} ({kind}): {detail}; no action sent (logged once per kind)")
 
     def _on_observation(self, msg: Image) -> None:
         start = time.perf_counter()
@@ -173,6 +324,78 @@ class HeadNode(Node):
             return
         if self.policy is None:
             return
+        self._answer(obs, msg.header.stamp, start)
+
+    def _on_image(self, msg: Image) -> None:
+        self._on_frame(msg, image_to_array, "raw")
+
+    def _on_compressed(self, msg: CompressedImage) -> None:
+        self._on_frame(msg, compressed_to_array, "compressed")
+
+    def _on_reset_stack(self, _request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        if self.stream is not None:
+            self.stream.reset_requested = True
+        response.success, response.message = True, "the next frame restarts the stack"
+        return response
+
+    def _on_frame(self, msg: Image | CompressedImage, read: Reader, transport: str) -> None:
+        """One frame: check and decode it, then answer from the stack (a resend) or push it and answer."""
+        start = time.perf_counter()
+        self.counts["frames"] += 1
+        if self.stream is not None and self.stream.is_other_transport_copy(stamp_to_ns(msg.header.stamp), transport):
+            self.counts["other_transport_copies"] += 1  # the same frame on the other topic: answered once already
+            return
+        try:
+            pixels, encoding = read(msg)  # every size is checked before anything is allocated
+            height, width = pixels.shape[:2]
+            if min(height, width) < MIN_SIDE:
+                raise ValueError(f"size {width}x{height} is smaller than {MIN_SIDE}x{MIN_SIDE}")
+        except ValueError as error:
+            self._malformed(malformed_kind(error), str(error), "frame")
+            return
+        except Exception as error:  # noqa: BLE001 - a decoder failing on hostile bytes is bad input, never a crash
+            self._malformed("compressed" if isinstance(msg, CompressedImage) else "other",
+                            f"{type(error).__name__}: {' '.join(str(error).split())[:200]}", "frame")
+            return
+        if self.policy is None:
+            return
+        stream = self._stream()
+        stamp = stamp_to_ns(msg.header.stamp)
+        if stream.is_resend(stamp):
+            self.counts["resends"] += 1
+            self._answer(stream.current, msg.header.stamp, start)
+            return
+        try:
+            frame = stream.contract.frame(pixels, encoding)
+        except ValueError as error:
+            self._malformed(malformed_kind(error), str(error), "frame")
+            return
+        episode, layout = episode_of(msg.header.frame_id), (int(height), int(width), encoding)
+        reason = stream.restart_reason(stamp, episode, layout)
+        if reason is not None:
+            self._restarted(reason, stream.layout, layout)
+        self._answer(stream.push(frame, stamp, episode, layout, restart=reason is not None, transport=transport),
+                     msg.header.stamp, start)
+
+    def _stream(self) -> FrameStream:
+        """The frame stack for the serving policy's contract (a head with another contract starts a new one)."""
+        contract = self.policy.contract
+        if self.stream is None or self.stream.contract != contract:
+            if self.stream is not None:
+                self.restarts["contract"] += 1
+            self.stream = FrameStream(contract, round(self.stack_timeout_s * 1e9))
+        return self.stream
+
+    def _restarted(self, reason: str, old: Layout | None, new: Layout) -> None:
+        self.restarts[reason] += 1
+        if reason == "size":
+            n = self.restarts[reason]
+            if n == 1 or n % 1000 == 0:
+                self.get_logger().warning(f"frame {reason} changed mid-stream ({old[1]}x{old[0]} {old[2]} -> "
+                                          f"{new[1]}x{new[0]} {new[2]}; {n} so far): the stack restarts")
+
+    def _answer(self, obs: np.ndarray, stamp, start: float) -> None:
+        """The policy's action for ``obs`` as a Joy stamped ``stamp`` (none for non-finite logits)."""
         logits = self.policy.logits(obs)[0]
         if not np.all(np.isfinite(logits)):
             self.counts["nonfinite_logits"] += 1
@@ -182,7 +405,7 @@ class HeadNode(Node):
                                         "NaN/inf or it overflowed: check the checkpoint)")
             return
         action = Joy()
-        action.header.stamp = msg.header.stamp
+        action.header.stamp = stamp
         action.header.frame_id = str(self.policy.metadata["head"])
         action.axes = [float(v) for v in logits]
         action.buttons = [int(np.argmax(logits))]
@@ -195,6 +418,8 @@ class HeadNode(Node):
         values = {"head": str(self.get_parameter("head").value), "backend": str(self.get_parameter("backend").value),
                   **{k: str(v) for k, v in self.counts.items()},
                   **{f"malformed_{k}": str(v) for k, v in self.malformed_kinds.items()}}
+        if self.input == "frames":
+            values.update({f"stack_restarts_{k}": str(v) for k, v in self.restarts.items()})
         if self.latency_ms:
             lat = np.array(self.latency_ms)
             values.update(latency_p50_ms=f"{np.percentile(lat, 50):.3f}", latency_p99_ms=f"{np.percentile(lat, 99):.3f}")
@@ -216,18 +441,23 @@ def _reason(error: Exception) -> str:
 
 
 def main(args: list[str] | None = None) -> int:
-    rclpy.init(args=args)
+    # SIGINT/SIGTERM only set `stop`: rclpy's handlers would shut the context down under a running
+    # callback (its publish then fails: "[FATAL] ... publisher's context is invalid") or raise
+    # KeyboardInterrupt wherever the main thread is. The context ends after spinning has stopped.
+    stop = init_with_stop_flag(args)
     try:
         node = HeadNode()
     except VkdError as error:  # a bad parameter value: one line naming it, exit code 2
         print(f"head_node: error: {one_line(error)}", file=sys.stderr)
         rclpy.try_shutdown()
+        ignore_stop_signals()
         return 2
     try:
-        spin_until(node)
+        spin_until(node, stop.is_set)
     finally:
         node.destroy_node()
         rclpy.try_shutdown()
+        ignore_stop_signals()
     return 0
 
 

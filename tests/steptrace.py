@@ -60,18 +60,23 @@ class StepTrace:
 
 
 def assert_same_steps(got: list[dict], want: list[dict], logits_atol: float = 1e-5, what: str = "over ROS",
-                      unseen: int = 0) -> None:
+                      unseen: int = 0, observations_optional: bool = False) -> None:
     """Every step equal: same (episode, t), observation hash, action and logits (to ``logits_atol``), and
     the action the env applied is the one answered.
 
     ``unseen``: how many steps may lack the answer as this listener saw it (a head restarted mid-run can
     answer before the listener has discovered it); for those the action the env applied must still be
-    the in-process one, and only the logits go unchecked."""
+    the in-process one, and only the logits go unchecked.
+
+    ``observations_optional``: a step whose observation this listener did not see is still checked on
+    its action and logits (the policy did not read that topic, e.g. a head on camera frames, so the
+    env's depth-1 observation writer may drop a copy meant only for this lagging listener)."""
     assert len(got) == len(want), f"{what}: {len(got)} steps, in process {len(want)}"
     for k, (g, w) in enumerate(zip(got, want)):
         where = f"{what}: step {k} (episode {w['episode']}, t {w['t']})"
         assert (g["episode"], g["t"]) == (w["episode"], w["t"]), f"{where}: got episode {g['episode']}, t {g['t']}"
-        assert g["obs_sha256"] == w["obs_sha256"], f"{where}: the observation differs"
+        if not (observations_optional and g["obs_sha256"] is None):
+            assert g["obs_sha256"] == w["obs_sha256"], f"{where}: the observation differs"
         assert len(g.get("obs_copies", [g["obs_sha256"]])) <= 1, f"{where}: copies of one stamp differ"
         if "applied" in g:
             assert g["applied"] == w["action"], f"{where}: the env applied {g['applied']}, in process {w['action']}"

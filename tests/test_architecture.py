@@ -15,8 +15,8 @@ PACKAGES = ("vkd_env", "vkd_policy", "vkd_train")
 
 #: Modules that are ROS adapters and may import rclpy when imported. Every other module of the
 #: three packages must import with rclpy unavailable.
-ROS_MODULES = {"vkd_env.env_node", "vkd_env.spin", "vkd_env.topics", "vkd_policy.head_node",
-               "vkd_train.nodes.player", "vkd_train.nodes.recorder"}
+ROS_MODULES = {"vkd_env.env_node", "vkd_env.camera_node", "vkd_env.spin", "vkd_env.topics", "vkd_env.images",
+               "vkd_policy.head_node", "vkd_train.nodes.player", "vkd_train.nodes.recorder"}
 
 #: Which layer may import which (a layer is a package or a vkd_train subpackage). Downwards only.
 LAYERS = {
@@ -193,7 +193,7 @@ sys.exit(1 if failed else 0)
 
 def test_every_non_node_module_imports_without_rclpy():
     core = sorted(m for m in set(module_files()) - ROS_MODULES if not m.endswith(".__main__"))  # scripts
-    assert "vkd_train.bags.dataset" in core and "vkd_policy.heads" in core
+    assert "vkd_train.bags.dataset" in core and "vkd_policy.heads" in core and "vkd_env.contract" in core
     done = subprocess.run([sys.executable, "-c", BLOCK_ROS, *core], capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stdout + done.stderr
 

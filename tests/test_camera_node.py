@@ -185,3 +185,46 @@ def test_a_bad_source_is_refused_in_one_line_with_exit_code_2(kind, tmp_path):
     assert run.returncode == 2, out
     assert len(lines) == 1 and lines[0].startswith("camera_node: error: ") and "fix: " in lines[0], out
     assert f"source {source!r}" in lines[0] if source else "parameter source=''" in lines[0], out
+
+
+def test_camera_node_on_a_video_drives_a_head_frame_by_frame(procs, client, video, tmp_path):
+    """The deploy-onto-a-camera route: camera_node plays the video, head_node (input:=frames) answers
+    every frame, and each answer equals the in-process policy on the stack of the frames OpenCV itself
+    decodes from that file (MJPG is lossy: the reference reads the same file, not the renders)."""
+    import os
+
+    from sensor_msgs.msg import Joy
+
+    from models import make_models
+    from vkd_env.contract import stack_frames
+    from vkd_env.topics import ACTION_QOS, ACTION_TOPIC
+    from vkd_policy import load_policy
+
+    path, back = video
+    home = make_models(tmp_path, env="acrobot", heads=())
+    teacher = home / "models/teachers/acrobot_seed0.pt"
+    policy = load_policy(teacher)
+    want = policy.logits(stack_frames(back, policy.contract, encoding="bgr8"))
+    assert len(set(want.argmax(axis=1).tolist())) >= 2 or np.ptp(want, axis=0).max() > 1e-3  # frames matter
+    answers: dict[int, Joy] = {}
+    client.node.create_subscription(Joy, ACTION_TOPIC, lambda m: answers.setdefault(stamp_to_ns(m.header.stamp), m),
+                                    ACTION_QOS)
+    head = procs.start([ROS2, "run", "vkd_policy", "head_node", "--ros-args", "-p", "head:=teacher", "-p", "env:=acrobot",
+                        "-p", "input:=frames", "-p", "image_transport:=raw"], env=dict(os.environ, VKD_HOME=str(home)))
+    client.spin_until(lambda: client.node.count_publishers(ACTION_TOPIC) >= 1
+                      and client.node.count_subscribers(IMAGE_TOPIC) >= 2, timeout=60, what="head_node up")
+    node = start(procs, path, "rate_hz:=10.0", "subscribers:=2")  # the head and this client: neither misses frame 0
+    client.spin_until(lambda: node.poll() is not None and len(answers) >= len(back), timeout=60,
+                      what=f"{len(back)} answers")
+    assert node.returncode == 0, procs.log(node)
+    client.spin(0.5)
+    # one answer per frame, in the frames' order (stamps strictly increase; this listener may have matched
+    # the camera later than the head did, so the answers, not its own copies of the frames, are counted)
+    stamps = sorted(answers)
+    assert len(stamps) == len(back), (len(stamps), procs.log(node)[-2000:])
+    for k, stamp in enumerate(stamps):
+        got = np.asarray(answers[stamp].axes)
+        np.testing.assert_allclose(got, want[k], rtol=0, atol=1e-5, err_msg=f"frame {k}")
+        assert list(answers[stamp].buttons) == [int(want[k].argmax())]
+    head.send_signal(signal.SIGINT)
+    assert head.wait(timeout=20) == 0

@@ -24,6 +24,9 @@ def ros_trace(env, head, teacher, ckpt, n: int, seed):
         lengths = {int(e["episode"]): int(e["length"]) for e in loop.episodes}
         total = sum(lengths[k] for k in episodes)
         loop.spin_until(lambda: len(loop.attached.steps(episodes)) >= total, 30, "every transition")
+        # a step's answer and its transition travel on two topics: the last answers may still be on the way
+        # (one writer, in order: once the last step's answer is here, every earlier one is)
+        loop.spin_until(lambda: loop.attached.steps(episodes)[-1]["action"] is not None, 10, "the last step's answer")
         return episodes, loop.attached.steps(episodes), loop.episodes
     finally:
         loop.close()

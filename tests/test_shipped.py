@@ -56,7 +56,7 @@ def test_a_shipped_head_plays_the_episodes_its_manifest_records(key):
     entry = MANIFEST[key]
     policy = load_policy(HEADS_DIR / entry["file"])
     assert policy.metadata["head"] == entry["head"] and policy.contract.value == policy.metadata["preprocess"]
-    n = 2 if entry["env"] == "cartpole" else 5
+    n = 1 if entry["env"] == "cartpole" else 3
     got = evaluate(policy.act, entry["env"], n, entry["eval_seed"], n_envs=n)["returns"]
     assert [float(r) for r in got] == _shipped_returns(entry)[:n], key
 

@@ -17,8 +17,8 @@
   from the node's clock, strictly increasing.
 * Pacing: ``rate_hz`` frames per second; ``0`` publishes as fast as the source is read (a device
   paces itself; a file is read at up to ~1000 frames/s, which floods a slow subscriber: it then sees
-  only the newest frames). Before the first frame it waits up to ``wait_for_subscriber_s`` for a
-  subscriber of the frames, and ``SUBSCRIBER_GRACE_S`` more once one is seen (DDS matches the two
+  only the newest frames). Before the first frame it waits up to ``wait_for_subscriber_s`` for
+  ``subscribers`` subscribers of the frames (default 1), and ``SUBSCRIBER_GRACE_S`` more once one is seen (DDS matches the two
   directions of a pair separately: a frame sent before the subscriber matched this writer is lost).
 * ``loop:=false`` (default): after the last frame it waits (bounded) until every reliable subscriber
   has acknowledged the frames, then exits 0. A video file ends at its first frame that does not read;
@@ -74,8 +74,10 @@ PARAMETERS = (
     ("compression", "png", "compressed:=true: png (lossless) or jpeg", dict(choices=CHOICES["compression"])),
     ("rate_hz", 30.0, "frames per second (0 = as fast as the source is read)", dict(low=0.0, high=10000.0)),
     ("loop", False, "at the end of the source start it again (pass + 1); false: exit 0 after the last frame", {}),
-    ("wait_for_subscriber_s", 5.0, "before the first frame, wait up to this long for a subscriber of the frames (s)",
-     dict(low=0.0, high=3600.0)),
+    ("wait_for_subscriber_s", 5.0, "before the first frame, wait up to this long for `subscribers` subscribers of "
+     "the frames (s)", dict(low=0.0, high=3600.0)),
+    ("subscribers", 1, "how many subscribers (raw and compressed together) to wait for before the first frame",
+     dict(low=1, high=1000)),
 )
 
 
@@ -245,6 +247,7 @@ class CameraNode(Node):
         self._warned = False
         self._start_after: float | None = None  # when frame 0 may go (set once a subscriber is seen)
         self._wait_deadline = time.monotonic() + float(p["wait_for_subscriber_s"])
+        self.subscribers = int(p["subscribers"])
         self._diag_t, self._diag_frames = time.monotonic(), 0
         self.create_timer(1.0 / self.rate_hz if self.rate_hz > 0 else FASTEST_PERIOD_S, self._on_tick)
         self.create_timer(1.0, self._publish_diagnostics)
@@ -258,7 +261,7 @@ class CameraNode(Node):
         now = time.monotonic()
         if self._start_after is None:
             pubs = [self.image_pub] + ([self.compressed_pub] if self.compressed_pub else [])
-            if any(pub.get_subscription_count() > 0 for pub in pubs):
+            if sum(pub.get_subscription_count() for pub in pubs) >= self.subscribers:
                 self._start_after = now + SUBSCRIBER_GRACE_S
             elif now >= self._wait_deadline:
                 self._start_after = now

@@ -177,9 +177,11 @@ class EnvNode(Node):
             self.create_timer(self.period, self._on_tick)
         self.create_timer(1.0, self._publish_diagnostics)
         self.create_timer(min(0.25, self.resend_s / 2), self._on_watchdog)
-        frames = f" + {self.frame_format} frames{' (+ PNG)' if self.compressed else ''}" if self.frame_format else ""
+        what = {"stacked": "stacked observations", "frames": f"{self.frame_format} frames",
+                "both": f"stacked observations and {self.frame_format} frames"}[self.publish_mode]
+        what += " (and their PNG)" if self.compressed else ""
         self.get_logger().info(f"serving {ENV_IDS[self.env_name]} in {self.mode} mode, seed {self.seed}, "
-                               f"episodes {self.episodes or 'forever'}; publishing {self.publish_mode}{frames}")
+                               f"episodes {self.episodes or 'forever'}; publishing {what}")
         if rgb:
             self.get_logger().info("frame_format rgb8: rendering with gymnasium's renderer (the renderer parameter is "
                                    "not used), so the stacked observations come from the same render as the frames")
@@ -267,6 +269,8 @@ class EnvNode(Node):
         msg = DiagnosticArray(status=[status])
         msg.header.stamp = ns_to_stamp(stamp)
         self.episode_pub.publish(msg)
+        self.get_logger().info(f"episode {self.episode} (seed {self.ep_seed}): return {self.ep_return:g} in {self.t} steps"
+                               + (" (aborted)" if aborted else ""))
         self.counts["episodes"] += 1
         self.episode += 1
         if self.episodes and self.episode >= self.episodes:

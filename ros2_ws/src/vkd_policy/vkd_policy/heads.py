@@ -114,6 +114,10 @@ class VQCHead(nn.Module):
         self.readout = nn.Linear(self.n_qubits, n_actions)
         self._qnode = None
         self.quantum_seconds = 0.0  # wall time spent inside the circuit simulation (forward)
+        # hardware-like read-out (vkd_policy.noise, whatever the backend) when set: shots (an int: <Z> from
+        # that many joint samples, drawn with ``generator`` or torch's global one) and/or noise (a
+        # noise.NoiseModel); None (the default) keeps the exact path above unchanged
+        self.shots, self.noise, self.generator = None, None, None
 
     @property
     def qnode(self):
@@ -136,8 +140,18 @@ class VQCHead(nn.Module):
             state = torch.where(zero, torch.full_like(features, 1.0 / math.sqrt(features.shape[-1])), state)
         return state
 
+    def _hardware(self) -> bool:
+        """Whether shots or a non-zero noise model are set (then vkd_policy.noise simulates the read-out)."""
+        noise = getattr(self, "noise", None)
+        return getattr(self, "shots", None) is not None or (noise is not None and not noise.is_zero)
+
     def expectations(self, inputs: torch.Tensor) -> torch.Tensor:
-        """<Z_q> for circuit inputs [B, .] -> [B, n_qubits], on this head's backend."""
+        """<Z_q> for circuit inputs [B, .] -> [B, n_qubits], on this head's backend (or with shots/noise)."""
+        if self._hardware():
+            from vkd_policy import noise
+
+            return noise.expectations(self.kind, inputs, self.weights.to(inputs.dtype), shots=self.shots,
+                                      noise=self.noise, generator=self.generator)
         if self.backend == "fused":
             if not torch.is_grad_enabled() or not (inputs.requires_grad or self.weights.requires_grad):
                 # inference: the compiled map (cached per weights version), 3 ops instead of ~30
@@ -164,7 +178,7 @@ class VQCHead(nn.Module):
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
         if (self.kind == "amplitude" and self.backend == "fused" and torch.is_grad_enabled() and not features.requires_grad
-                and self.weights.requires_grad and circuit_c.usable(features, self.weights)):
+                and self.weights.requires_grad and circuit_c.usable(features, self.weights) and not self._hardware()):
             # training on a frozen encoder's features: the C kernel normalises them itself (same rule
             # as circuit_inputs), which saves the three torch ops of circuit_inputs per step
             start = time.perf_counter()

@@ -208,6 +208,14 @@ def build_parser() -> argparse.ArgumentParser:
     _seed(q)
     _json(q)
     q.set_defaults(func=_target("vkd_train.bench.loop:run"))
+    q = bench.add_parser("noise", help="VQC heads with shots and noise: fused vs PennyLane default.mixed and default.qubit(shots)")
+    q.add_argument("--samples", type=POSITIVE_INT, default=1,
+                   help="samples per head on default.mixed (seconds each; default 1); default.qubit with shots runs 10x as many")
+    q.add_argument("--noise", default="depol=1e-3,depol2=1e-2,amp=1e-3,phase=2e-3,readout=0.02/0.03",
+                   help="noise model, KEY=VALUE,...: depol, depol2, amp, phase, readout (P or P01/P10)")
+    _seed(q)
+    _json(q)
+    q.set_defaults(func=_target("vkd_train.bench.noise:run"))
 
     p = sub.add_parser("demo", help="the whole pipeline at small scale (what `make demo` runs)")
     _seed(p)

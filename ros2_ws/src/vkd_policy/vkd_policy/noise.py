@@ -1,0 +1,647 @@
+"""Shots and noise for the VQC heads: the same circuit as :mod:`vkd_policy.fused`, read out as hardware does.
+
+``expectations(kind, inputs, weights, shots=None, noise=None, generator=None, seed=None) -> [B, n]``:
+
+* ``shots=None, noise=None`` (or an all-zero :class:`NoiseModel`): the existing exact fused path,
+  unchanged (the same call :class:`vkd_policy.heads.VQCHead` makes: ``fused.infer`` without
+  gradients, ``fused.angle_circuit`` / ``fused.amplitude_circuit`` with them).
+* ``shots=N``: N joint computational-basis samples of all qubits together, drawn from the final
+  state's |psi|^2 (as counts per bitstring, Multinomial(N, |psi|^2), :func:`draw_counts`); each <Z_q>
+  is the mean of (-1)^bit_q over the same N samples, so the estimates are correlated as on hardware.
+  Seeded: a ``torch.Generator`` or ``seed`` (same seed, same numbers); neither: torch's global
+  generator. :func:`sample` returns the bitstrings themselves [B, N, n], those counts in a random
+  shot order.
+* ``noise=NoiseModel(...)``: exact noisy expectations from the density matrix (below), then the
+  readout confusion. With ``shots`` too: bitstrings drawn from the noisy diagonal pushed through the
+  readout confusion, which is, in distribution, drawing the prepared bitstring and then flipping each
+  of its bits per shot (P(read 1 | 0) = p01, P(read 0 | 1) = p10) independently.
+
+**The channel rule** (one rule, the same in :func:`reference_operations`, the PennyLane ``default.mixed``
+circuit the tests compare with): after every gate of the circuit of :func:`vkd_policy.heads.circuit`,
+on the wires the gate acted on,
+
+* a 1-qubit gate (RY, RZ, and the angle embedding's RY): DepolarizingChannel(p1), then
+  AmplitudeDamping(gamma), then PhaseDamping(lambda);
+* a CNOT(a, b): the 2-qubit depolarising channel (1 - p2) rho + p2/15 sum_{P != II} P rho P on (a, b),
+  then AmplitudeDamping, PhaseDamping on a, then on b;
+* the amplitude embedding is a state preparation, taken as ideal (no channel after it);
+* readout: the per-qubit confusion [[1 - p01, p10], [p01, 1 - p10]] on the final populations
+  (<Z> -> (1 - p01 - p10) <Z> + (p10 - p01) per qubit).
+
+**The density-matrix simulation.** rho is kept as a [B, 4^n] tensor in an interleaved layout: one
+base-4 digit 2 r_q + c_q per qubit (row bit, column bit), so a channel on one qubit or on two
+neighbouring qubits is one matrix product of its superoperator (4 x 4 or 16 x 16) with a view of rho,
+no transposes, never a 2^n x 2^n superoperator. Gates and their channels are composed into one
+superoperator; the single-qubit layers are folded into the CNOT ring's 16 x 16 factors, so the whole
+full-matrix part is n products (plus one axis roll for the ring's wrap-around CNOT(n-1, 0)). After the
+second layer's RY the rest (RZ and its channels, the last CNOT ring with its channels, readout) maps
+populations to populations (checked: no coherence feeds a population), so it runs on the diagonal
+alone, 2^n numbers per sample. Samples go through in chunks of about 2 MB of rho, so each pass stays
+in cache. All torch ops: differentiable with autograd (inputs and weights).
+
+Verification (``tests/test_noise.py``): noisy expectations against PennyLane ``default.mixed`` with
+the same channels, both heads, to 1e-6 in float64; shots against exact probabilities and PennyLane's
+own ``default.qubit`` shot sampling with joint-distribution and correlation statistics that catch
+planted wrong samplers.
+"""
+from __future__ import annotations
+
+import itertools
+import math
+import numbers
+from dataclasses import dataclass, fields
+
+import numpy as np
+import torch
+
+from vkd_policy import fused
+
+# ----------------------------------------------------------------------------- the noise model
+
+_KEYS = {  # spec key -> field (the field names work as keys too)
+    "depol": "depolarizing_1q", "depol1": "depolarizing_1q", "depolarizing_1q": "depolarizing_1q",
+    "depol2": "depolarizing_2q", "depolarizing_2q": "depolarizing_2q",
+    "amp": "amplitude_damping", "amplitude_damping": "amplitude_damping",
+    "phase": "phase_damping", "phase_damping": "phase_damping",
+    "readout": "readout",
+}
+
+
+def _probability(value, name: str) -> float:
+    """A float in [0, 1], else a ValueError naming ``name``."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Real) or not (0.0 <= float(value) <= 1.0):
+        raise ValueError(f"{name} must be a probability in [0, 1], got {value!r}")  # (NaN fails the range too)
+    return float(value)
+
+
+@dataclass(frozen=True)
+class NoiseModel:
+    """Strengths of the channels of the rule in this module's docstring; all 0 = noiseless.
+
+    depolarizing_1q (p1), depolarizing_2q (p2), amplitude_damping (gamma), phase_damping (lambda):
+    per gate. readout = (p01, p10): P(read 1 | prepared 0), P(read 0 | prepared 1), every qubit."""
+
+    depolarizing_1q: float = 0.0
+    depolarizing_2q: float = 0.0
+    amplitude_damping: float = 0.0
+    phase_damping: float = 0.0
+    readout: tuple[float, float] = (0.0, 0.0)
+
+    def __post_init__(self):
+        for f in fields(self):
+            if f.name == "readout":
+                continue
+            object.__setattr__(self, f.name, _probability(getattr(self, f.name), f.name))
+        r = self.readout
+        if isinstance(r, (int, float)) and not isinstance(r, bool):
+            r = (r, r)
+        if isinstance(r, (str, bytes)) or not hasattr(r, "__len__") or len(r) != 2:
+            raise ValueError(f"readout must be a pair (p01, p10) of probabilities in [0, 1], got {self.readout!r}")
+        object.__setattr__(self, "readout", (_probability(r[0], "readout p01"), _probability(r[1], "readout p10")))
+
+    @property
+    def gate_noise(self) -> bool:
+        """Whether any channel acts after gates (else only the readout confusion)."""
+        return any((self.depolarizing_1q, self.depolarizing_2q, self.amplitude_damping, self.phase_damping))
+
+    @property
+    def is_zero(self) -> bool:
+        return not self.gate_noise and self.readout == (0.0, 0.0)
+
+    @classmethod
+    def parse(cls, spec: str) -> "NoiseModel":
+        """``"depol=1e-3,depol2=1e-2,amp=1e-4,phase=1e-4,readout=0.02"`` -> a NoiseModel.
+
+        Keys: depol (or depol1, depolarizing_1q), depol2 (depolarizing_2q), amp (amplitude_damping),
+        phase (phase_damping), readout (``P`` for p01 = p10 = P, or ``P01/P10``). Missing keys are 0;
+        ``""`` or ``"none"`` is the noiseless model. A ValueError names the bad key or value."""
+        values: dict = {}
+        text = spec.strip()
+        if text.lower() in ("", "none", "0"):
+            return cls()
+        for item in text.split(","):
+            item = item.strip()
+            if not item:
+                continue
+            key, eq, value = item.partition("=")
+            key, value = key.strip(), value.strip()
+            if not eq or not key:
+                raise ValueError(f"noise spec {spec!r}: {item!r} is not KEY=VALUE")
+            field = _KEYS.get(key.lower())
+            if field is None:
+                raise ValueError(f"noise spec {spec!r}: unknown key {key!r} "
+                                 f"(expected one of depol, depol2, amp, phase, readout)")
+            if field in values:
+                raise ValueError(f"noise spec {spec!r}: key {key!r} ({field}) given twice")
+            parts = value.split("/") if field == "readout" else [value]
+            if field == "readout" and len(parts) not in (1, 2):
+                raise ValueError(f"noise spec {spec!r}: readout={value!r} must be P or P01/P10")
+            got = []
+            for part in parts:
+                try:
+                    number = float(part)
+                except ValueError:
+                    raise ValueError(f"noise spec {spec!r}: {key}={value!r} is not a number") from None
+                if not (0.0 <= number <= 1.0):
+                    raise ValueError(f"noise spec {spec!r}: {key}={value!r} must be a probability in [0, 1]")
+                got.append(number)
+            values[field] = (got[0], got[-1]) if field == "readout" else got[0]
+        return cls(**values)
+
+    def spec(self) -> str:
+        """The :meth:`parse` string of this model (non-zero strengths only; ``"none"`` if all are 0)."""
+        parts = [f"{k}={getattr(self, f)!r}" for k, f in (("depol", "depolarizing_1q"), ("depol2", "depolarizing_2q"),
+                                                          ("amp", "amplitude_damping"), ("phase", "phase_damping"))
+                 if getattr(self, f)]
+        p01, p10 = self.readout
+        if p01 or p10:
+            parts.append(f"readout={p01!r}" if p01 == p10 else f"readout={p01!r}/{p10!r}")
+        return ",".join(parts) or "none"
+
+
+# ----------------------------------------------------------------------------- Kraus operators
+
+_PAULI = {"I": [[1, 0], [0, 1]], "X": [[0, 1], [1, 0]], "Y": [[0, -1j], [1j, 0]], "Z": [[1, 0], [0, -1]]}
+
+
+def _pauli(name: str, dtype=torch.complex128) -> torch.Tensor:
+    return torch.tensor(_PAULI[name], dtype=dtype)
+
+
+def depolarizing_kraus(p: float, dtype=torch.complex128) -> list[torch.Tensor]:
+    """1 qubit, PennyLane's DepolarizingChannel(p): sqrt(1-p) I, sqrt(p/3) X, Y, Z."""
+    return [math.sqrt(1 - p) * _pauli("I", dtype)] + [math.sqrt(p / 3) * _pauli(a, dtype) for a in "XYZ"]
+
+
+def depolarizing_2q_kraus(p: float, dtype=torch.complex128) -> list[torch.Tensor]:
+    """2 qubits: sqrt(1-p) II and sqrt(p/15) P for the 15 other two-qubit Paulis (first wire's factor first)."""
+    out = []
+    for a, b in itertools.product("IXYZ", repeat=2):
+        scale = math.sqrt(1 - p) if a + b == "II" else math.sqrt(p / 15)
+        out.append(scale * torch.kron(_pauli(a, dtype), _pauli(b, dtype)))
+    return out
+
+
+def amplitude_damping_kraus(gamma: float, dtype=torch.complex128) -> list[torch.Tensor]:
+    """PennyLane's AmplitudeDamping(gamma)."""
+    return [torch.tensor([[1, 0], [0, math.sqrt(1 - gamma)]], dtype=dtype),
+            torch.tensor([[0, math.sqrt(gamma)], [0, 0]], dtype=dtype)]
+
+
+def phase_damping_kraus(lam: float, dtype=torch.complex128) -> list[torch.Tensor]:
+    """PennyLane's PhaseDamping(lambda)."""
+    return [torch.tensor([[1, 0], [0, math.sqrt(1 - lam)]], dtype=dtype),
+            torch.tensor([[0, 0], [0, math.sqrt(lam)]], dtype=dtype)]
+
+
+def readout_kraus(p01: float, p10: float, dtype=torch.complex128) -> list[torch.Tensor]:
+    """A channel whose effect on populations is the readout confusion (for PennyLane's side):
+    |0> -> |1> with p01, |1> -> |0> with p10."""
+    return [torch.tensor([[math.sqrt(1 - p01), 0], [0, math.sqrt(1 - p10)]], dtype=dtype),
+            torch.tensor([[0, math.sqrt(p10)], [0, 0]], dtype=dtype),
+            torch.tensor([[0, 0], [math.sqrt(p01), 0]], dtype=dtype)]
+
+
+def confusion(model: NoiseModel) -> torch.Tensor:
+    """[2, 2] float64: M[read, true] = P(read | true)."""
+    p01, p10 = model.readout
+    return torch.tensor([[1 - p01, p10], [p01, 1 - p10]], dtype=torch.float64)
+
+
+# ----------------------------------------------------------------------------- superoperators
+# Interleaved layout: a qubit's digit is 2 r + c (row bit r, column bit c of rho); for two qubits
+# (a, b) the 16-index is 4 (2 r_a + c_a) + (2 r_b + c_b). S[out, in]: vec(rho') = S vec(rho).
+
+
+def _unitary_superop(u: torch.Tensor) -> torch.Tensor:
+    """[..., 2, 2] -> [..., 4, 4]: rho -> U rho U^dagger, S[(x, y), (a, b)] = U[x, a] conj(U[y, b])."""
+    s = u[..., :, None, :, None] * u.conj()[..., None, :, None, :]
+    return s.reshape(*u.shape[:-2], 4, 4)
+
+
+def _kraus_superop_1q(kraus: list[torch.Tensor]) -> torch.Tensor:
+    return sum(_unitary_superop(k) for k in kraus)
+
+
+def _kraus_superop_2q(kraus: list[torch.Tensor]) -> torch.Tensor:
+    """Kraus operators [4, 4] on (a, b) (a's bit most significant) -> the interleaved 16 x 16 superoperator."""
+    total = 0
+    for k in kraus:
+        k4 = k.reshape(2, 2, 2, 2)  # [xa, xb, ra, rb]
+        # S[xa, ya, xb, yb, ra, ca, rb, cb] = K[xa xb, ra rb] conj K[ya yb, ca cb]
+        total = total + torch.einsum("ikmo,jlnp->ijklmnop", k4, k4.conj())
+    return total.reshape(16, 16)
+
+
+_CNOT = [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 0, 1], [0, 0, 1, 0]]
+
+
+class _Channels:
+    """The rule's constant superoperators for one model, dtype and device."""
+
+    def __init__(self, model: NoiseModel, cdtype: torch.dtype, device):
+        c = torch.complex128
+
+        def one(kraus_lists):
+            s = torch.eye(4, dtype=c)
+            for kraus in kraus_lists:
+                s = _kraus_superop_1q(kraus) @ s
+            return s
+
+        damping = [k for k in (amplitude_damping_kraus(model.amplitude_damping) if model.amplitude_damping else None,
+                               phase_damping_kraus(model.phase_damping) if model.phase_damping else None) if k]
+        after_1q = ([depolarizing_kraus(model.depolarizing_1q)] if model.depolarizing_1q else []) + damping
+        self.after_1q = one(after_1q)  # [4, 4]: after every 1-qubit gate
+        d = one(damping)
+        two = _kraus_superop_2q([torch.tensor(_CNOT, dtype=c)])
+        if model.depolarizing_2q:
+            two = _kraus_superop_2q(depolarizing_2q_kraus(model.depolarizing_2q)) @ two
+        self.cnot = torch.kron(d, d) @ two  # [16, 16]: CNOT(a, b) and its channels, a's digit first
+        self.after_1q, self.cnot = self.after_1q.to(cdtype).to(device), self.cnot.to(cdtype).to(device)
+
+
+_CHANNELS: dict = {}  # (model, complex dtype, device) -> _Channels
+
+
+def _ry_superop(theta: torch.Tensor, cdtype) -> torch.Tensor:
+    """[...] angles -> [..., 4, 4] (real entries, in cdtype)."""
+    c, s = torch.cos(theta / 2), torch.sin(theta / 2)
+    u = torch.stack([torch.stack([c, -s], -1), torch.stack([s, c], -1)], -2)
+    return _unitary_superop(u).to(cdtype)
+
+
+def _rz_superop(phi: torch.Tensor, cdtype) -> torch.Tensor:
+    """[...] angles -> [..., 4, 4]: diag(1, e^{-i phi}, e^{i phi}, 1)."""
+    phase = torch.polar(torch.ones_like(phi), -phi).to(cdtype)
+    one = torch.ones_like(phase)
+    return torch.diag_embed(torch.stack([one, phase, phase.conj(), one], -1))
+
+
+def _population_transfer(s: torch.Tensor, qubits: int) -> torch.Tensor:
+    """The populations -> populations block of a superoperator (2^k x 2^k, real), after checking that
+    no coherence feeds a population (what lets the circuit's tail run on the diagonal alone)."""
+    if qubits == 1:
+        diag = [0, 3]
+    else:
+        diag = [12 * a + 3 * b for a in (0, 1) for b in (0, 1)]
+    off = [i for i in range(4 ** qubits) if i not in diag]
+    rows = s[diag]
+    leak = rows[:, off].abs().max() if off else 0.0
+    if float(leak) > 1e-12:
+        raise AssertionError(f"a coherence feeds a population (|S| = {float(leak):.3g}): the diagonal tail would be wrong")
+    return rows[:, diag].real
+
+
+def _apply(rho: torch.Tensor, s: torch.Tensor, position: int, n: int, width: int) -> torch.Tensor:
+    """vec(rho) [B, 4^n] -> the superoperator s (4^width square) on digits position.. position+width-1."""
+    d = 4 ** width
+    right = 4 ** (n - position - width)
+    if right == 1:
+        return (rho.reshape(-1, d) @ s.transpose(0, 1)).reshape(rho.shape)
+    view = rho.reshape(-1, d, right)
+    return torch.matmul(s, view).reshape(rho.shape)
+
+
+def _apply_populations(p: torch.Tensor, t: torch.Tensor, wires: tuple[int, ...], n: int) -> torch.Tensor:
+    """Populations p [B, 2^n] (wire 0 most significant) -> the transfer matrix t on ``wires``."""
+    k = len(wires)
+    view = p.reshape(-1, *([2] * n))
+    out = torch.tensordot(view, t.reshape([2] * (2 * k)), dims=([1 + w for w in wires], list(range(k, 2 * k))))
+    # tensordot puts the new axes last: move them back to the wires' places
+    out = torch.movedim(out, list(range(out.dim() - k, out.dim())), [1 + w for w in wires])
+    return out.reshape(p.shape)
+
+
+# ----------------------------------------------------------------------------- the exact paths
+
+def _check(kind: str, inputs: torch.Tensor, weights: torch.Tensor) -> int:
+    if kind not in ("angle", "amplitude"):
+        raise ValueError(f"kind must be angle or amplitude, got {kind!r}")
+    if weights.dim() != 3 or weights.shape[0] != fused.LAYERS or weights.shape[2] != 2:
+        raise ValueError(f"weights must have shape ({fused.LAYERS}, n_qubits, 2), got {tuple(weights.shape)}")
+    n = weights.shape[1]
+    width = n if kind == "angle" else 2 ** n
+    if inputs.dim() != 2 or inputs.shape[1] != width:
+        raise ValueError(f"{kind} inputs must have shape [B, {width}] for {n} qubits, got {tuple(inputs.shape)}")
+    return n
+
+
+def exact(kind: str, inputs: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+    """Today's noiseless fused <Z> [B, n], chosen as VQCHead.expectations does (inference: the compiled map)."""
+    if not torch.is_grad_enabled() or not (inputs.requires_grad or weights.requires_grad):
+        return fused.infer(kind, inputs, weights)
+    run = fused.angle_circuit if kind == "angle" else fused.amplitude_circuit
+    return run(inputs, weights)
+
+
+def probabilities(kind: str, inputs: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+    """|psi|^2 of the noiseless final state [B, 2^n] (wire 0 the most significant bit), no gradient, from
+    the fused simulation's state before the last CNOT ring ([Re | Im], without the last RZ layer, a phase
+    that |.|^2 drops): the ring only permutes the probabilities."""
+    n = _check(kind, inputs, weights)
+    with torch.no_grad():
+        if kind == "angle":
+            x = fused._embed_angles(inputs, weights[0, :, 0])
+        else:
+            x = fused._apply_ry_layer(inputs, weights[0, :, 0], n)
+        y = fused._evolve(x, weights, n)
+        size = 2 ** n
+        p = y[:, :size] ** 2 + y[:, size:] ** 2
+        return p[:, fused.ring_permutation(n).to(p.device)]
+
+
+def _diagonal_index(order: list[int], n: int) -> torch.Tensor:
+    """Positions in the interleaved vec(rho) of the populations, in standard basis order (wire 0 most
+    significant), for qubits stored in ``order`` (order[s] = the qubit at digit s)."""
+    k = torch.arange(2 ** n)
+    index = torch.zeros_like(k)
+    for s, q in enumerate(order):
+        index += 3 * ((k >> (n - 1 - q)) & 1) * 4 ** (n - 1 - s)
+    return index
+
+
+def _chunk(n: int, cdtype: torch.dtype) -> int:
+    """Samples per density-matrix pass: about 2 MB per tensor, so that a pass stays in cache (measured on 2
+    shared cores, n = 9, complex128: 26 ms per sample one at a time, 65 ms eight at a time, 143 ms at 16)."""
+    item = 16 if cdtype == torch.complex128 else 8
+    return max(1, (2 << 20) // (item * 4 ** n))
+
+
+def noisy_populations(kind: str, inputs: torch.Tensor, weights: torch.Tensor, model: NoiseModel) -> torch.Tensor:
+    """The noisy final state's diagonal [B, 2^n] (before readout), from the density matrix; differentiable."""
+    n = _check(kind, inputs, weights)
+    real = inputs.dtype if inputs.dtype in (torch.float32, torch.float64) else torch.float64
+    cdtype = torch.complex128 if real == torch.float64 else torch.complex64
+    device = inputs.device
+    key = (model, cdtype, str(device))
+    ch = _CHANNELS.get(key)
+    if ch is None:
+        if len(_CHANNELS) > 32:
+            _CHANNELS.clear()
+        ch = _CHANNELS[key] = _Channels(model, cdtype, device)
+    w = weights.to(real)
+    n1 = ch.after_1q
+    ry = n1 @ _ry_superop(w[:, :, 0], cdtype)  # [2, n, 4, 4]: RY and its channels, per layer and qubit
+    rz = n1 @ _rz_superop(w[:, :, 1], cdtype)
+    layer1 = rz[0] @ ry[0]  # [n, 4, 4]
+    eye = torch.eye(4, dtype=cdtype, device=device)
+    g = ch.cnot
+    # the ring CNOT(q, q+1), CNOT(n-1, 0) with the single-qubit layers folded in (see the docstring)
+    ring = []
+    for q in range(n - 1):
+        f = g
+        if kind == "amplitude":  # layer 1's RY RZ on qubit q+1 (and q = 0) before its first CNOT
+            f = f @ (torch.kron(layer1[0], layer1[1]) if q == 0 else torch.kron(eye, layer1[q + 1]))
+        if q >= 1:  # layer 2's RY on qubit q after its last CNOT
+            f = torch.kron(ry[1, q], eye) @ f
+        ring.append(f)
+    ring.append(torch.kron(ry[1, n - 1], ry[1, 0]) @ g)  # CNOT(n-1, 0), then layer 2's RY on both
+    # the tail on populations: layer 2's RZ channels, the second ring with its channels
+    t1 = _population_transfer(n1, 1).to(real)  # RZ itself leaves populations as they are
+    t2 = _population_transfer(g, 2).to(real)
+    order_after = list(range(1, n)) + [0]
+    diag = _diagonal_index(order_after, n).to(device)
+    outs = []
+    chunk = _chunk(n, cdtype)
+    for start in range(0, inputs.shape[0], chunk):
+        x = inputs[start:start + chunk]
+        b = x.shape[0]
+        if kind == "angle":
+            e0 = torch.zeros(4, dtype=cdtype, device=device)
+            e0[0] = 1
+            emb = n1 @ _ry_superop(x.to(real), cdtype)  # [b, n, 4, 4]: embedding RY and its channels
+            v = (layer1 @ (emb @ e0[:, None]))[..., 0]  # [b, n, 4]: each qubit's rho after layer 1's 1q gates
+            rho = v[:, 0]
+            for q in range(1, n):
+                rho = (rho[:, :, None] * v[:, q, None, :]).reshape(b, -1)
+        else:
+            xs = x.to(real)
+            rho = (xs[:, :, None] * xs[:, None, :]).reshape(b, *([2] * (2 * n)))
+            rho = rho.permute(0, *[a for q in range(n) for a in (1 + q, 1 + n + q)]).reshape(b, 4 ** n).to(cdtype)
+        for q in range(n - 1):
+            rho = _apply(rho, ring[q], q, n, 2)
+        # wrap-around: move qubit 0's digit to the end, so (n-1, 0) are the last two digits
+        rho = rho.reshape(b, 4, 4 ** (n - 1)).transpose(1, 2).reshape(b, 4 ** n)
+        rho = _apply(rho, ring[n - 1], n - 2, n, 2)
+        p = rho[:, diag].real
+        for q in range(n):
+            p = _apply_populations(p, t1, (q,), n)
+        for q in range(n):
+            p = _apply_populations(p, t2, (q, (q + 1) % n), n)
+        outs.append(p)
+    if not outs:
+        return torch.zeros(0, 2 ** n, dtype=real, device=device)
+    return torch.cat(outs)
+
+
+def readout_populations(p: torch.Tensor, model: NoiseModel) -> torch.Tensor:
+    """The readout confusion on every qubit of populations p [B, 2^n]."""
+    if model.readout == (0.0, 0.0):
+        return p
+    n = p.shape[1].bit_length() - 1
+    m = confusion(model).to(dtype=p.dtype, device=p.device)
+    for q in range(n):
+        p = _apply_populations(p, m, (q,), n)
+    return p
+
+
+def readout_expectations(z: torch.Tensor, model: NoiseModel) -> torch.Tensor:
+    """<Z> read through the confusion: (1 - p01 - p10) <Z> + (p10 - p01), per qubit."""
+    p01, p10 = model.readout
+    if (p01, p10) == (0.0, 0.0):
+        return z
+    return (1 - p01 - p10) * z + (p10 - p01)
+
+
+def _signs(n: int, like: torch.Tensor) -> torch.Tensor:
+    return fused.z_signs(n).to(dtype=like.dtype, device=like.device)
+
+
+def _generator(generator: torch.Generator | None, seed: int | None, device) -> torch.Generator | None:
+    if generator is not None and seed is not None:
+        raise ValueError("pass a generator or a seed, not both")
+    if seed is not None:
+        return torch.Generator(device=device).manual_seed(int(seed))
+    return generator
+
+
+def _shots(shots) -> int:
+    if isinstance(shots, bool) or not isinstance(shots, numbers.Integral) or shots < 1:
+        raise ValueError(f"shots must be a positive integer or None, got {shots!r}")
+    return int(shots)
+
+
+def _numpy_rng(generator: torch.Generator | None) -> np.random.Generator:
+    """A numpy generator seeded from the torch one (which moves on), or from torch's global generator."""
+    device = generator.device if generator is not None else "cpu"
+    return np.random.default_rng(int(torch.randint(0, 2 ** 62, (1,), generator=generator, device=device)))
+
+
+def draw_counts(populations: torch.Tensor, shots: int, generator: torch.Generator | None = None) -> torch.Tensor:
+    """[B, 2^n] populations -> [B, 2^n] int64 counts of ``shots`` independent joint draws per row: one
+    Multinomial(shots, p) per row (numpy's ``Generator.multinomial``, seeded from ``generator``; exact,
+    and 1.5-3x faster here than drawing the shots one by one with torch.searchsorted)."""
+    shots = _shots(shots)
+    b, size = populations.shape
+    if b == 0:
+        return torch.zeros(0, size, dtype=torch.long, device=populations.device)
+    p = populations.detach().to(torch.float64).cpu()
+    if bool((p < 0).any()):  # rounding in a density matrix's diagonal (-1e-17): those states are empty
+        p = p.clamp_min(0)
+    total = p.sum(dim=1, keepdim=True)
+    if not bool((total > 0).all()) or not bool(torch.isfinite(total).all()):
+        raise ValueError("populations must be finite with a positive sum in every row")
+    counts = _numpy_rng(generator).multinomial(shots, (p / total).numpy())
+    return torch.from_numpy(counts).to(populations.device)
+
+
+def draw(populations: torch.Tensor, shots: int, generator: torch.Generator | None = None) -> torch.Tensor:
+    """[B, 2^n] populations -> [B, shots] basis-state indices, shot by shot: the counts of
+    :func:`draw_counts` in a uniformly random order (the same distribution as ``shots`` independent draws)."""
+    counts = draw_counts(populations, shots, generator)
+    b, size = counts.shape
+    states = torch.arange(size, device=counts.device).repeat(b)
+    index = torch.repeat_interleave(states, counts.reshape(-1)).reshape(b, -1)  # each row sorted
+    order = torch.rand(b, index.shape[1], generator=generator, device=counts.device).argsort(dim=1)
+    return torch.gather(index, 1, order)
+
+
+def bits_of(index: torch.Tensor, n: int) -> torch.Tensor:
+    """Basis-state indices [...] -> [..., n] uint8 bits, column q = wire q (wire 0 the most significant)."""
+    shift = torch.arange(n - 1, -1, -1, device=index.device)
+    return ((index[..., None] >> shift) & 1).to(torch.uint8)
+
+
+def measured_populations(kind: str, inputs: torch.Tensor, weights: torch.Tensor,
+                         noise: NoiseModel | None = None) -> torch.Tensor:
+    """[B, 2^n] the distribution of measured bitstrings: the final state's diagonal (noisy or not), then the
+    readout confusion. Drawing from it is the same, in distribution, as drawing the prepared bitstring and
+    flipping each of its bits per shot (0 -> 1 with p01, 1 -> 0 with p10), independently."""
+    noise = noise or NoiseModel()
+    with torch.no_grad():
+        p = noisy_populations(kind, inputs, weights, noise) if noise.gate_noise else probabilities(kind, inputs, weights)
+        return readout_populations(p.to(torch.float64), noise)
+
+
+def sample(kind: str, inputs: torch.Tensor, weights: torch.Tensor, shots: int, noise: NoiseModel | None = None,
+           generator: torch.Generator | None = None, seed: int | None = None) -> torch.Tensor:
+    """[B, shots, n] uint8 measured bitstrings (all qubits measured together, shot by shot in draw order)."""
+    n = _check(kind, inputs, weights)
+    shots = _shots(shots)
+    g = _generator(generator, seed, inputs.device)
+    return bits_of(draw(measured_populations(kind, inputs, weights, noise), shots, g), n)
+
+
+def expectations(kind: str, inputs: torch.Tensor, weights: torch.Tensor, shots: int | None = None,
+                 noise: NoiseModel | None = None, generator: torch.Generator | None = None,
+                 seed: int | None = None) -> torch.Tensor:
+    """<Z_q> [B, n] of the ``kind`` circuit for circuit inputs [B, .] (as VQCHead.circuit_inputs gives)
+    and weights [2, n, 2]: exact (``shots=None``) or estimated from ``shots`` joint samples; noiseless
+    (``noise`` None or all zero: the existing fused path) or with ``noise``'s channels (module docstring).
+    Shot estimates are seeded by ``generator`` or ``seed`` and carry no gradient; the exact noisy path is
+    differentiable."""
+    n = _check(kind, inputs, weights)
+    if noise is not None and not isinstance(noise, NoiseModel):
+        raise ValueError(f"noise must be a NoiseModel or None, got {type(noise).__name__}")
+    noise = noise or NoiseModel()
+    if shots is None:
+        if noise.is_zero:
+            return exact(kind, inputs, weights)
+        if not noise.gate_noise:
+            return readout_expectations(exact(kind, inputs, weights), noise)
+        p = readout_populations(noisy_populations(kind, inputs, weights, noise), noise)
+        return (p @ _signs(n, p)).to(inputs.dtype)
+    shots = _shots(shots)
+    g = _generator(generator, seed, inputs.device)
+    counts = draw_counts(measured_populations(kind, inputs, weights, noise), shots, g).to(torch.float64)
+    # mean of (-1)^bit_q over the shots = sum over basis states of count * z_q / shots
+    return ((counts @ _signs(n, counts)) / shots).to(inputs.dtype)
+
+
+# ----------------------------------------------------------------------------- PennyLane's side
+
+def reference_operations(circuit, inputs, weights, model: NoiseModel | None = None) -> list:
+    """The operations of ``circuit`` (a PennyLane quantum function of (inputs, weights): pass
+    ``vkd_policy.heads.circuit(kind, n_qubits)``, the heads' one definition) for one sample, the angle
+    embedding as its RY gates, with the rule's channels inserted after every gate (PennyLane's own
+    channels; zero-strength ones left out, which is the same map) and the readout channel on every wire
+    at the end. (The circuit comes in as an argument: vkd_policy.heads imports this module.)"""
+    import pennylane as qml
+
+    model = model or NoiseModel()
+    n = weights.shape[1]
+    with qml.queuing.AnnotatedQueue() as queue:
+        circuit(inputs, weights)
+    tape = qml.tape.QuantumScript.from_queue(queue)
+    ops = []
+    for op in tape.operations:
+        ops.extend(op.decomposition() if op.name == "AngleEmbedding" else [op])
+    depol2 = [k.numpy() for k in depolarizing_2q_kraus(model.depolarizing_2q)] if model.depolarizing_2q else None
+    out = []
+
+    def damp(wire):
+        if model.amplitude_damping:
+            out.append(qml.AmplitudeDamping(model.amplitude_damping, wires=wire))
+        if model.phase_damping:
+            out.append(qml.PhaseDamping(model.phase_damping, wires=wire))
+
+    for op in ops:
+        out.append(op)
+        if op.name in ("AmplitudeEmbedding", "StatePrep"):
+            continue  # the state preparation is ideal
+        wires = list(op.wires)
+        if len(wires) == 1:
+            if model.depolarizing_1q:
+                out.append(qml.DepolarizingChannel(model.depolarizing_1q, wires=wires[0]))
+            damp(wires[0])
+        elif len(wires) == 2:
+            if depol2 is not None:
+                out.append(qml.QubitChannel(depol2, wires=wires))
+            damp(wires[0])
+            damp(wires[1])
+        else:
+            raise AssertionError(f"unexpected {len(wires)}-qubit gate {op.name}")
+    if model.readout != (0.0, 0.0):
+        kraus = [k.numpy() for k in readout_kraus(*model.readout)]
+        out.extend(qml.QubitChannel(kraus, wires=q) for q in range(n))
+    return out
+
+
+def reference_expectations(circuit, inputs, weights, model: NoiseModel | None = None,
+                           readout_prob: float | None = None) -> list[float]:
+    """<Z_q> of one sample on PennyLane ``default.mixed`` with the rule's channels (float64);
+    ``readout_prob``: default.mixed's own (symmetric) readout error on top."""
+    import pennylane as qml
+
+    n = weights.shape[1]
+    tape = qml.tape.QuantumScript(reference_operations(circuit, inputs, weights, model),
+                                  [qml.expval(qml.PauliZ(q)) for q in range(n)])
+    device = qml.device("default.mixed", wires=n, readout_prob=readout_prob)
+    if readout_prob is not None:
+        # PennyLane 0.45.1 hands the float itself to measure(), which iterates it (TypeError; PennyLane
+        # issue #9612): give it the list of channels it expects, its bit flip at measurement
+        device.readout_err = [lambda wire: qml.BitFlip(readout_prob, wires=wire)]
+    (result,) = qml.execute([tape], device)
+    return [float(v) for v in result]
+
+
+def reference_samples(circuit, inputs, weights, shots: int, seed: int):
+    """[shots, n] bitstrings of one sample from PennyLane ``default.qubit`` with ``shots`` (qml.sample
+    of all wires: joint samples) for the noiseless circuit."""
+    import pennylane as qml
+
+    n = weights.shape[1]
+    tape = qml.tape.QuantumScript(reference_operations(circuit, inputs, weights), [qml.sample(wires=range(n))],
+                                  shots=shots)
+    (result,) = qml.execute([tape], qml.device("default.qubit", wires=n, seed=seed))
+    return result
+
+
+def reference_probabilities(circuit, inputs, weights):
+    """[2^n] exact probabilities (qml.probs of all wires) of the noiseless circuit on ``default.qubit``."""
+    import pennylane as qml
+
+    n = weights.shape[1]
+    tape = qml.tape.QuantumScript(reference_operations(circuit, inputs, weights), [qml.probs(wires=range(n))])
+    (result,) = qml.execute([tape], qml.device("default.qubit", wires=n))
+    return result

@@ -326,7 +326,9 @@ def test_agreement_on_the_committed_acrobot_sample_bag():
                          capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     r = json.loads(out.stdout)
-    assert r["steps"] == len(dataset.load(SAMPLE)) and r["agreement"] == 1.0 and r["mean_kl"] < 1e-9
+    # float32 recomputation of the recorded logits: KL ~1e-9 (1.8e-9 seen under load); an off-by-one
+    # pairing of steps gives 1.7e-7, so the bound still tells them apart
+    assert r["steps"] == len(dataset.load(SAMPLE)) and r["agreement"] == 1.0 and r["mean_kl"] < 2e-8
 
 
 @pytest.mark.ros

@@ -187,3 +187,46 @@ def test_the_shipped_teachers_state_their_contract():
     for env in ("cartpole", "acrobot"):
         policy = load_policy(paths.default_teacher_path(env))
         assert policy.contract.shape == (4, 84, 84) and policy.contract.value == policy.metadata["preprocess"]
+
+
+def _jpeg_with_a_fake_header(height: int, width: int) -> bytes:
+    """A JPEG whose real frame header declares height x width, after a fill byte (legal: libjpeg skips
+    it) and a comment that hides a 16x16 frame header where a scanner that took the fill byte for a
+    marker would land (the review's bypass of the size check)."""
+    import struct
+
+    import cv2
+
+    small = bytes(cv2.imencode(".jpg", np.zeros((16, 16), np.uint8))[1])
+    k = small.index(b"\xff\xc0")
+    real = bytearray(small)
+    real[k + 5:k + 9] = struct.pack(">HH", height, width)
+    com_len = 0xFFF0
+    payload = bytearray(com_len - 2)
+    off = 2 + 2 + ((0xFE << 8) | (com_len >> 8)) - 7
+    payload[off:off + 11] = b"\xff\xc0\x00\x0b\x08" + struct.pack(">HH", 16, 16) + b"\x01\x01"
+    return bytes(real[:2]) + b"\xff" + b"\xff\xfe" + struct.pack(">H", com_len) + bytes(payload) + bytes(real[2:])
+
+
+def test_compressed_headers_are_read_as_the_decoder_reads_them():
+    from sensor_msgs.msg import CompressedImage
+
+    # a fill byte before a marker does not hide the real (oversized) frame header
+    with pytest.raises(ValueError, match="over the limit"):
+        compressed_to_array(CompressedImage(format="jpeg", data=_jpeg_with_a_fake_header(8000, 8000)))
+    decoded = compressed_to_array(CompressedImage(format="jpeg", data=_jpeg_with_a_fake_header(16, 24)))[0]
+    assert decoded.shape[:2] == (16, 24)  # and a JPEG with a fill byte is read, not refused
+    # 16-bit PNGs are refused from the header, before decoding
+    import cv2
+
+    png16 = bytes(cv2.imencode(".png", np.zeros((16, 16, 4), np.uint16))[1])
+    with pytest.raises(ValueError, match="16-bit PNG"):
+        compressed_to_array(CompressedImage(format="png", data=png16))
+    # hostile marker soup is refused in bounded time
+    with pytest.raises(ValueError, match="segments"):
+        compressed_to_array(CompressedImage(format="jpeg", data=b"\xff\xd8" + b"\xff\xd0" * 1_000_000))
+    # a publisher that packed RGB says so in `format`: decoded as rgb8, the same grey frame
+    rgb = np.random.default_rng(1).integers(0, 256, (40, 60, 3), dtype=np.uint8)
+    packed = CompressedImage(format="rgb8; png compressed rgb8", data=bytes(cv2.imencode(".png", rgb)[1]))
+    pixels, encoding = compressed_to_array(packed)
+    assert encoding == "rgb8" and np.array_equal(DEFAULT.frame(pixels, encoding), DEFAULT.frame(rgb, "rgb8"))

@@ -225,8 +225,9 @@ def test_a_stack_restart_pads_with_the_frame_and_is_counted_by_reason(head, epis
         client.call_reset_stack()
     elif reason == "backwards":
         stamp = last_stamp - DT_NS // 2
-    elif reason == "gap":
+    elif reason == "gap":  # a camera-like stream (ids without env_node's episodes): the gap rule applies
         stamp = client.next_stamp(1_500_000_000)  # stack_timeout_s is 1.0 (header stamps)
+        ep = "camera"
     elif reason == "size":
         rgb = _small(rgb)
     elif reason == "no restart: encoding":
@@ -254,6 +255,18 @@ def test_a_stack_restart_pads_with_the_frame_and_is_counted_by_reason(head, epis
 
 
 # ---------------------------------------------------------------------------------- 3. resend
+def test_a_slow_answer_does_not_restart_a_stack_that_has_episode_ids(head, episode, policy):
+    """With env_node's episode ids the episode rule decides: a gap longer than stack_timeout_s (a head
+    swap loading, a slow answer) continues the stack instead of restarting it mid-episode."""
+    client, _, _ = head
+    ep = play(client, episode, range(6))
+    before = restarts(client.diag_after(time.time_ns()))
+    rgb, obs, logits = episode[6]
+    answer = client.ask(as_message("rgb8", rgb, obs, client.next_stamp(1_500_000_000), f"{ep}/6"))
+    assert close(answer, logits), (list(answer.axes), logits.tolist())  # the continued stack: the env's own
+    assert restarts(client.diag_after(time.time_ns())) == before
+
+
 def test_a_resend_is_answered_again_and_not_pushed_twice(head, episode):
     client, _, _ = head
     ep = client.new_episode()
@@ -266,6 +279,21 @@ def test_a_resend_is_answered_again_and_not_pushed_twice(head, episode):
             again = client.ask(msg)  # the same message, same stamp: what env_node resends
             assert close(again, logits) and len(client.answers[stamp_to_ns(msg.header.stamp)]) == 2
     assert int(client.diag_after(time.time_ns())["resends"]) == before + 1
+
+
+def test_frames_that_all_carry_one_stamp_are_each_pushed_not_taken_for_resends(head, episode):
+    """A publisher that never sets header.stamp (every frame stamped the same): equal stamps with other
+    bytes are new frames, answered from the pushed stack (and counted as repeated_stamps); only the same
+    stamp, id and bytes is a resend."""
+    client, _, _ = head
+    ep = client.new_episode()
+    stamp = client.next_stamp(5_000_000_000)  # past the gap: this stream starts fresh
+    before = int(client.diag_after(time.time_ns())["repeated_stamps"])
+    for t in range(6):
+        rgb, obs, logits = episode[t]
+        answer = client.ask(as_message("rgb8", rgb, obs, stamp, f"{ep}/{t}"))
+        assert close(answer, logits), (t, list(answer.axes), logits.tolist())
+    assert int(client.diag_after(time.time_ns())["repeated_stamps"]) == before + 5
 
 
 def test_a_frame_sent_raw_and_compressed_is_answered_once(head, episode):

@@ -139,14 +139,19 @@ def _both(kind: str, x: torch.Tensor, w: torch.Tensor, x_grad: bool, w_grad: boo
     return results
 
 
-def _assert_same(results, dtype):
+def _assert_same(results, dtype, batch: int = 1):
     tol = 1e-10 if dtype == torch.float64 else 5e-5
-    for got, want in zip(*results):
+    for k, (got, want) in enumerate(zip(*results)):  # k: 0 output, 1 input gradient, 2 weight gradient
         if want is None:
             assert got is None
             continue
         assert got.shape == want.shape and got.dtype == want.dtype
-        torch.testing.assert_close(got, want, atol=tol * max(1.0, want.abs().max().item() if want.numel() else 1.0), rtol=0)
+        # the weight gradient (the last result) sums over the batch: float32 rounding grows with its
+        # square root (a 4099 batch differed by 8e-5 of the largest entry, in two orders of summation)
+        grows = k == 2 and dtype == torch.float32
+        scale = max(1.0, (batch / 64) ** 0.5) if grows else 1.0
+        torch.testing.assert_close(got, want, atol=tol * scale * max(1.0, want.abs().max().item() if want.numel() else 1.0),
+                                   rtol=0)
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
@@ -159,7 +164,7 @@ def test_c_kernels_equal_torch_for_every_batch_size(kind, dtype, batch):
     if kind == "amplitude":
         x = torch.nn.functional.normalize(x + 0.1, dim=1)
     w = torch.rand(2, n, 2, dtype=dtype) * 6
-    _assert_same(_both(kind, x, w, True, True), dtype)
+    _assert_same(_both(kind, x, w, True, True), dtype, batch)
 
 
 def _layouts(kind: str, dtype):

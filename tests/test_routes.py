@@ -61,3 +61,63 @@ def test_every_step_over_a_frames_route_equals_in_process(head, route):
     # the head stacked frames itself: it restarted its stack at each episode, never answered a resend
     assert int(head_diag.get("stack_restarts_episode", 0)) >= 1, head_diag
     assert head_diag.get("malformed") == "0", head_diag
+
+
+def test_1000_mixed_malformed_frames_unpaced_change_no_step_of_a_frames_loop():
+    """Junk on the frames topics while a frames loop runs (bad encodings, sizes, steps, short data, a
+    10^10-pixel PNG header, corrupt bytes; unpaced): the head counts every one by kind, answers none,
+    and every step of the episodes around them is still the in-process one."""
+    import struct
+
+    import numpy as np
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import CompressedImage, Image
+
+    from vkd_env.images import frame_to_compressed
+    from vkd_env.topics import COMPRESSED_SUFFIX, IMAGE_TOPIC
+
+    head = "angle"
+    teacher, ckpt = paths.default_teacher_path(ENV), paths.default_head_path(ENV, head)
+    env_params, head_params = ROUTES["mono8"]
+    loop = RosLoop(ENV, head, teacher, ckpt, seed=33, episodes=0, attach=StepTrace,
+                   env_params={**env_params, "resend_s": 60.0}, head_params={**head_params, "image_transport": "any"})
+    png = bytes(frame_to_compressed(np.zeros((16, 16), np.uint8), "mono8", 0, "").data)
+    huge = png[:16] + struct.pack(">II", 100_000, 100_000) + png[24:]
+    junk = [Image(encoding="yuv422", height=84, width=84, step=168, data=bytes(84 * 168)),
+            Image(encoding="rgb8", height=0, width=0, step=0, data=b""),
+            Image(encoding="mono8", height=84, width=84, step=84, data=bytes(100)),
+            Image(encoding="rgb8", height=84, width=84, step=100, data=bytes(84 * 252)),
+            CompressedImage(format="png", data=huge), CompressedImage(format="png", data=png[:40] + bytes(60))]
+    try:
+        # transient local: the head's frame reader asks for it (a volatile writer would never match)
+        qos = QoSProfile(depth=2000, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        raw = loop.node.create_publisher(Image, IMAGE_TOPIC, qos)
+        packed = loop.node.create_publisher(CompressedImage, IMAGE_TOPIC + COMPRESSED_SUFFIX, qos)
+        loop.spin_until(lambda: raw.get_subscription_count() >= 1 and packed.get_subscription_count() >= 1, 30,
+                        "the head to discover the injector")
+        loop.spin_until(lambda: len(loop.attached.steps(range(loop.first_episode, 10**6))) >= 5, 60, "the loop running")
+        for k in range(1000):
+            msg = junk[k % len(junk)]
+            msg.header.stamp.sec, msg.header.stamp.nanosec = 1, k  # stamps of no real frame
+            (packed if isinstance(msg, CompressedImage) else raw).publish(msg)
+        counted = lambda: int(loop.diagnostics.get("vkd/head_node", {}).get("malformed", 0))  # noqa: E731
+        loop.spin_until(lambda: counted() >= 1000, 60, "the head to count 1000 malformed frames")
+        done = {int(e["episode"]) for e in loop.episodes}
+        episodes = range(loop.first_episode, max(done | {loop.first_episode}) + 2)
+        loop.spin_until(lambda: {int(e["episode"]) for e in loop.episodes} >= set(episodes), 120, f"episodes {episodes}")
+        total = sum(int(e["length"]) for e in loop.episodes if int(e["episode"]) in episodes)
+        loop.spin_until(lambda: len(loop.attached.steps(episodes)) >= total, 30, "every transition")
+        loop.spin_until(lambda: loop.attached.steps(episodes)[-1]["action"] is not None, 10, "the last step's answer")
+        got = loop.attached.steps(episodes)
+        diag = dict(loop.diagnostics["vkd/head_node"])
+        junk_answered = [st for st in loop.attached.actions if 1_000_000_000 <= st < 1_000_001_000]
+    finally:
+        loop.close()
+    assert counted_kinds(diag) == {"encoding": 167, "size": 333, "data": 167, "step": 167, "compressed": 166}, diag
+    assert junk_answered == []  # no junk frame (stamped 1 s + k ns) got an answer
+    want = trace(load_policy(ckpt, teacher=teacher), ENV, len(episodes), seed=33, first=episodes.start)
+    assert_same_steps(got, want, what="frames loop under junk", observations_optional=True)
+
+
+def counted_kinds(diag: dict) -> dict[str, int]:
+    return {k[len("malformed_"):]: int(v) for k, v in diag.items() if k.startswith("malformed_") and int(v)}

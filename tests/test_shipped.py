@@ -70,19 +70,23 @@ def client():
 
 @pytest.mark.ros
 @pytest.mark.slow
-@pytest.mark.parametrize("env", ["cartpole", "acrobot"])
-def test_the_documented_command_serves_the_shipped_angle_head(procs, client, env):
+@pytest.mark.parametrize("env,frames", [("cartpole", False), ("acrobot", False), ("cartpole", True)],
+                         ids=["cartpole", "acrobot", "cartpole-frames"])
+def test_the_documented_command_serves_the_shipped_angle_head(procs, client, env, frames):
     """`ros2 run vkd_policy head_node --ros-args -p head:=angle` with no checkpoint parameter and no
     VKD_HOME: the shipped head answers, and an env_node episode at the evaluation seed returns what
-    in-process evaluation of the shipped head returned for it."""
+    in-process evaluation of the shipped head returned for it; also with the env publishing full-size
+    rgb8 frames and the head stacking them (``input:=frames``)."""
     entry = MANIFEST[f"{env}/angle"]
     environ = {k: v for k, v in os.environ.items() if k != "VKD_HOME"}
     # the env first: lockstep, it waits for a policy, so this client matches it before episode 0 can end
+    frame_args = ["-p", "publish:=frames", "-p", "frame_format:=rgb8"] if frames else []
     procs.start([ROS2, "run", "vkd_env", "env_node", "--ros-args", "-p", f"env:={env}", "-p", "episodes:=2",
-                 "-p", f"seed:={entry['eval_seed']}"], env=environ)
-    client.spin_until(lambda: client.observations, 60, "the env's first observation")
+                 "-p", f"seed:={entry['eval_seed']}", *frame_args], env=environ)
+    client.spin_until(lambda: client.observations or client.node.count_publishers("/vkd/image"), 60, "the env")
     client.spin(1.0)  # the episode writer matched too (discovery of one participant's writers comes together)
-    head_args = ["-p", "head:=angle"] + ([] if env == "cartpole" else ["-p", f"env:={env}"])
+    head_args = ["-p", "head:=angle"] + ([] if env == "cartpole" else ["-p", f"env:={env}"]) + (
+        ["-p", "input:=frames"] if frames else [])
     head = procs.start([ROS2, "run", "vkd_policy", "head_node", "--ros-args", *head_args], env=environ)
     client.spin_until(lambda: len(client.episodes) >= 2, 120, "two episodes")
     assert [float(e["return"]) for e in client.episodes[:2]] == _shipped_returns(entry)[:2]

@@ -35,13 +35,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("runs", type=Path, help="the sweep's out folder (runs/shipped)")
     ap.add_argument("--seed", type=int, default=0, help="teacher seed whose heads are shipped (default 0)")
     ap.add_argument("--out", type=Path, default=ROOT / "models" / "heads", help="where the heads go (models/heads)")
-    ap.add_argument("--check-grid", type=Path, default=ROOT / "docs" / "results" / "raw",
-                    help="the paper grid's result.json tree to compare with ('' to skip)")
+    ap.add_argument("--check-grid", default=str(ROOT / "docs" / "results" / "raw"),
+                    help="the paper grid's result.json tree to compare with ('' to skip the check)")
     args = ap.parse_args(argv)
-    args.out.mkdir(parents=True, exist_ok=True)
+    grid_root = Path(args.check_grid) if args.check_grid else None
     manifest = {"made_by": "vkd sweep configs/shipped_heads.yaml --jobs 2; python tools/ship_heads.py runs/shipped",
                 "teacher_seed": args.seed, "heads": {}}
-    problems = []
+    problems, copies = [], []
     for env in ENVS:
         teacher = ROOT / "models" / "teachers" / f"{env}_seed{args.seed}.pt"
         for head in HEADS:
@@ -54,9 +54,12 @@ def main(argv: list[str] | None = None) -> int:
             evals = result["evaluations"]
             final, best = evals[-1], max(evals, key=lambda e: e["mean"])
             chosen = run / ("best.pt" if best["mean"] >= final["mean"] else "final.pt")
-            if args.check_grid and str(args.check_grid):
-                grid = json.loads((args.check_grid / env / f"teacher{args.seed}" / head / "budgetfull" / "rep0" /
-                                   "result.json").read_text())
+            if grid_root is not None:
+                grid_path = grid_root / env / f"teacher{args.seed}" / head / "budgetfull" / "rep0" / "result.json"
+                if not grid_path.is_file():
+                    problems.append(f"{grid_path} is missing (pass --check-grid '' to ship without the check)")
+                    continue
+                grid = json.loads(grid_path.read_text())
                 # the same episodes and every evaluation return equal (the KD dataset's hash covers float
                 # features and logits, whose last bits can differ between two recordings of the same episodes)
                 same = (grid["dataset"]["steps"] == result["dataset"]["steps"] and
@@ -66,9 +69,9 @@ def main(argv: list[str] | None = None) -> int:
                     problems.append(f"{env}/{head}: this run does not repeat the paper grid's run "
                                     f"(grid selected {grid['selected']}, here {result['selected']})")
             name = f"{env}_seed{args.seed}_{head}.pt"
-            shutil.copyfile(chosen, args.out / name)
+            copies.append((chosen, args.out / name))
             manifest["heads"][f"{env}/{head}"] = {
-                "file": name, "sha256": sha256(args.out / name), "env": env, "head": head,
+                "file": name, "sha256": sha256(chosen), "env": env, "head": head,
                 "from": chosen.name, "teacher": str(teacher.relative_to(ROOT)), "teacher_sha256": sha256(teacher),
                 "dataset_sha256": result["dataset"]["sha256"], "dataset_steps": result["dataset"]["steps"],
                 "head_parameters": result["head_parameters"], "selected": result["selected"],
@@ -76,9 +79,12 @@ def main(argv: list[str] | None = None) -> int:
                 "evaluations": [{k: e[k] for k in ("epoch", "mean", "std", "returns")} for e in evals],
                 "shipped_epoch": (best if chosen.name == "best.pt" else final)["epoch"]}
             print(f"{env:9s} {head:10s} {result['selected']:8.2f}  <- {chosen}")
-    if problems:
-        print("ship_heads: " + "\n  ".join(["not shipped:"] + problems), file=sys.stderr)
+    if problems:  # nothing is copied unless every head passes: a shipped set is never half replaced
+        print("ship_heads: " + "\n  ".join(["nothing shipped:"] + problems), file=sys.stderr)
         return 1
+    args.out.mkdir(parents=True, exist_ok=True)
+    for source, target in copies:
+        shutil.copyfile(source, target)
     (args.out / "manifest.json").write_text(json.dumps(manifest, indent=1, sort_keys=True) + "\n")
     print(f"wrote {args.out / 'manifest.json'}")
     return 0

@@ -56,7 +56,7 @@ class ObservationContract:
     value: str = "scale"
 
     def __post_init__(self) -> None:
-        if self.version != VERSION:
+        if type(self.version) is not int or self.version != VERSION:
             raise VkdError(f"observation contract version {self.version!r} is not known to this vkd (knows {VERSION})",
                            "update vkd, or re-create the checkpoint with this version")
         for name, choices in _CHOICES.items():

@@ -13,7 +13,12 @@ with the kind (``encoding``, ``size``, ``step``, ``data``, ``compressed``), for 
 """
 from __future__ import annotations
 
+import os
 import struct
+
+# OpenCV's own ceiling on a decoded image, read once at its first decode: the same limit as ours, a
+# second guard behind the header checks below
+os.environ.setdefault("OPENCV_IO_MAX_IMAGE_PIXELS", "33177600")
 
 import numpy as np
 from sensor_msgs.msg import CompressedImage, Image
@@ -91,28 +96,49 @@ def image_to_array(msg: Image) -> tuple[np.ndarray, str]:
 
 
 def _declared_size(data: bytes) -> tuple[int, int] | None:
-    """(height, width) from a PNG or JPEG header, or None if neither (then OpenCV decides)."""
+    """(height, width) from a PNG or JPEG header, or None if neither (then it is refused); ``ValueError``
+    for a header OpenCV would read differently or for more than 8 bits per sample."""
     if data[:8] == b"\x89PNG\r\n\x1a\n":
-        if len(data) < 24 or data[12:16] != b"IHDR":
+        if len(data) < 26 or data[12:16] != b"IHDR":
             raise ValueError("compressed: a PNG without its IHDR header")
         width, height = struct.unpack(">II", data[16:24])
+        if data[24] > 8:
+            raise ValueError(f"compressed: a {data[24]}-bit PNG, only 8-bit images are supported")
         return height, width
     if data[:2] == b"\xff\xd8":
-        k = 2
-        while k + 4 <= len(data):
+        k, segments = 2, 0
+        while k < len(data):
+            segments += 1
+            if segments > 4096:  # real JPEGs have a handful before the frame header; this bounds hostile ones
+                raise ValueError("compressed: a JPEG with more than 4096 segments before its frame header")
             if data[k] != 0xFF:
                 raise ValueError("compressed: a damaged JPEG (marker expected)")
-            marker = data[k + 1]
-            if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
-                k += 2
+            fill = k
+            while k < len(data) and data[k] == 0xFF:  # fill bytes before a marker (libjpeg skips them too)
+                k += 1
+            if k - fill > 65536:
+                raise ValueError("compressed: a JPEG with more than 64 KiB of fill bytes")
+            if k >= len(data):
+                break
+            marker = data[k]
+            k += 1
+            if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:  # no length
                 continue
-            length = struct.unpack(">H", data[k + 2:k + 4])[0]
+            if marker in (0xD9, 0xDA):  # end of image, or scan data before any frame header
+                break
+            if k + 2 > len(data):
+                break
+            length = struct.unpack(">H", data[k:k + 2])[0]
+            if length < 2:
+                raise ValueError("compressed: a damaged JPEG (segment length < 2)")
             if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
-                if k + 9 > len(data):
+                if k + 7 > len(data):
                     break
-                height, width = struct.unpack(">HH", data[k + 5:k + 9])
+                precision, height, width = data[k + 2], *struct.unpack(">HH", data[k + 3:k + 7])
+                if precision != 8:
+                    raise ValueError(f"compressed: a {precision}-bit JPEG, only 8-bit images are supported")
                 return height, width
-            k += 2 + length
+            k += length
         raise ValueError("compressed: a JPEG without a frame header")
     return None
 
@@ -133,6 +159,16 @@ def compressed_to_array(msg: CompressedImage) -> tuple[np.ndarray, str]:
         raise ValueError(f"compressed: OpenCV cannot decode these {len(data)} bytes (format {msg.format!r})")
     if pixels.dtype != np.uint8:
         raise ValueError(f"compressed: {pixels.dtype} pixels, only 8-bit images are supported")
+    if pixels.shape[:2] != declared:  # the header we checked is not the one OpenCV decoded
+        raise ValueError(f"compressed: decoded {pixels.shape[1]}x{pixels.shape[0]}, the header said "
+                         f"{declared[1]}x{declared[0]}")
     if pixels.ndim == 2:
         return pixels[:, :, None], "mono8"
-    return pixels, {3: "bgr8", 4: "bgra8"}.get(pixels.shape[2], "?")
+    # OpenCV hands back the bytes in the order they were packed: BGR unless the publisher says it packed
+    # RGB (image_transport's format "<encoding>; <png|jpeg> compressed <packed encoding>")
+    packed_rgb = msg.format.strip().endswith(("compressed rgb8", "compressed rgba8"))
+    if pixels.shape[2] == 3:
+        return pixels, "rgb8" if packed_rgb else "bgr8"
+    if pixels.shape[2] == 4:
+        return pixels, "rgba8" if packed_rgb else "bgra8"
+    raise ValueError(f"compressed: {pixels.shape[2]} channels decoded, expected 1, 3 or 4")

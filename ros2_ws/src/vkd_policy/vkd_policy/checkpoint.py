@@ -93,6 +93,8 @@ def _metadata(path: Path, raw) -> dict[str, Any]:
         raise VkdError(f"{path}: its metadata has type {type(raw).__name__}, expected a JSON string", FIX)
     try:
         meta = json.loads(raw)
+    except RecursionError:
+        raise VkdError(f"{path}: its metadata nests too deeply to be a vkd checkpoint's", FIX) from None
     except ValueError as error:
         raise VkdError(f"{path}: its metadata is not valid JSON ({error})", FIX) from None
     if not isinstance(meta, dict):

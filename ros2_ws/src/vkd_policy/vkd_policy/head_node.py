@@ -12,10 +12,12 @@
   the checkpoint's observation contract (``policy.contract``), stacks them here and answers each
   frame as above, stamped with the frame's stamp. The stack restarts (reset padding, as after an env
   reset) on the first frame, a new episode in an env_node frame id ``vkd/<env>/<episode>/<t>``, a
-  ``~/reset_stack`` call (``std_srvs/Trigger``), a stamp earlier than the last one, a stamp more
-  than ``stack_timeout_s`` after the last one (header stamps, not arrival times: a replayed stream
-  behaves as it was recorded), and a change of frame size or encoding (warned). A frame whose stamp
-  equals the last one's is a resend: answered again from the same stack, never pushed twice;
+  ``~/reset_stack`` call (``std_srvs/Trigger``), a stamp earlier than the last one (warned), for
+  frames without env_node's episode ids a stamp more than ``stack_timeout_s`` after the last one
+  (header stamps, not arrival times: a replayed stream behaves as it was recorded), and a change of
+  frame size (warned). A frame with the last one's stamp, frame id and bytes is a resend: answered
+  again from the same stack, never pushed twice; the same stamp with other bytes is a new frame
+  (counted as ``repeated_stamps``, warned: the stream does not set ``header.stamp``);
 * parameters: ``head`` (teacher|d512|d16|d8|angle|amplitude), ``env`` (cartpole|acrobot),
   ``teacher_checkpoint`` and ``head_checkpoint`` (empty: the shipped ``models/teachers/<env>_seed0.pt``
   and ``models/heads/<env>_seed0_<head>.pt``), ``backend`` (fused|default.qubit|lightning.qubit),
@@ -132,9 +134,9 @@ def build_policy(cfg: dict):
 
 # ------------------------------------------------------------------------- frames input
 #: Why the frame stack restarted (``stack_restarts_<reason>`` on /diagnostics), in the order checked:
-#: the first frame, a swap to a head with another observation contract, a ``~/reset_stack`` call, a
-#: new episode in the frame id, a stamp earlier than the last, a gap over ``stack_timeout_s``, a new
-#: frame size, a new encoding.
+#: the first frame, the first frame after a swap to a head with another observation contract, a
+#: ``~/reset_stack`` call, a new episode in the frame id, a stamp earlier than the last, a gap over
+#: ``stack_timeout_s`` (streams without episode ids only), a new frame size.
 RESTART_REASONS = ("first", "contract", "service", "episode", "backwards", "gap", "size")
 #: Frames with a side shorter than this are refused as ``size``: the contract would resize a 1x1
 #: frame to a uniform 84x84 one, which no policy was trained on (a broken camera, not an image).
@@ -165,9 +167,12 @@ class FrameStream:
     ``restart_reason`` for a new frame, then ``push`` with it.
     """
 
-    def __init__(self, contract: ObservationContract, timeout_ns: int) -> None:
+    def __init__(self, contract: ObservationContract, timeout_ns: int, first: str = "first") -> None:
         self.contract = contract
         self.timeout_ns = timeout_ns
+        self.first = first  # the reason of this stream's first restart ("contract" after a swap)
+        self.last_id: str | None = None  # frame id and bytes of the last pushed frame (a resend repeats both)
+        self.last_data = None
         self.current: np.ndarray | None = None  # the stack after the last pushed frame
         self.last_stamp: int | None = None
         self.last_transport: str | None = None  # raw|compressed: the topic the last pushed frame came on
@@ -176,9 +181,12 @@ class FrameStream:
         self.reset_requested = False
         self._stack = FrameStack(contract)
 
-    def is_resend(self, stamp_ns: int) -> bool:
-        """Whether a frame stamped ``stamp_ns`` is the last pushed frame sent again."""
-        return self.current is not None and stamp_ns == self.last_stamp
+    def is_resend(self, stamp_ns: int, frame_id: str | None = None, data=None) -> bool:
+        """Whether a frame stamped ``stamp_ns`` is the last pushed frame sent again (with ``frame_id`` and
+        ``data`` given: also the same id and bytes, so a stream that never sets its stamps is not frozen)."""
+        if self.current is None or stamp_ns != self.last_stamp:
+            return False
+        return frame_id is None or (frame_id == self.last_id and data == self.last_data)
 
     def is_other_transport_copy(self, stamp_ns: int, transport: str) -> bool:
         """The last pushed frame arriving on the other topic (a publisher that sends raw and compressed,
@@ -188,14 +196,16 @@ class FrameStream:
     def restart_reason(self, stamp_ns: int, episode: str | None, layout: Layout) -> str | None:
         """Why a new frame restarts the stack (one of :data:`RESTART_REASONS`), or None if it is pushed."""
         if self.current is None:
-            return "first"
+            return self.first
         if self.reset_requested:
             return "service"
         if episode is not None and self.episode is not None and episode != self.episode:
             return "episode"
         if stamp_ns < self.last_stamp:
             return "backwards"
-        if stamp_ns - self.last_stamp > self.timeout_ns:
+        # a gap means a new stream only where nothing else says so: with env_node's episode ids the episode
+        # rule restarts the stack, and a slow answer (a head swap loading) must not restart it mid-episode
+        if episode is None and stamp_ns - self.last_stamp > self.timeout_ns:
             return "gap"
         if layout[:2] != self.layout[:2]:
             return "size"
@@ -204,11 +214,11 @@ class FrameStream:
         return None
 
     def push(self, frame: np.ndarray, stamp_ns: int, episode: str | None, layout: Layout, restart: bool,
-             transport: str = "raw") -> np.ndarray:
+             transport: str = "raw", frame_id: str | None = None, data=None) -> np.ndarray:
         """Add a converted frame (``restart``: pad the stack with it); the new uint8 [stack, H, W]."""
         self.current = self._stack.reset(frame) if restart else self._stack.push(frame)
         self.last_stamp, self.layout, self.reset_requested = stamp_ns, layout, False
-        self.last_transport = transport
+        self.last_transport, self.last_id, self.last_data = transport, frame_id, data
         if episode is not None:
             self.episode = episode
         return self.current
@@ -237,6 +247,7 @@ class HeadNode(Node):
         else:
             self.counts["resends"] = 0
             self.counts["other_transport_copies"] = 0
+            self.counts["repeated_stamps"] = 0
             self._subscribe_frames(str(self.get_parameter("image_topic").value),
                                    str(self.get_parameter("image_transport").value))
         import torch  # after every parameter check: a refused value exits at once
@@ -361,10 +372,15 @@ class HeadNode(Node):
             return
         stream = self._stream()
         stamp = stamp_to_ns(msg.header.stamp)
-        if stream.is_resend(stamp):
+        if stream.is_resend(stamp, msg.header.frame_id, msg.data):
             self.counts["resends"] += 1
             self._answer(stream.current, msg.header.stamp, start)
             return
+        if stream.is_resend(stamp):  # the same stamp, another frame: the publisher does not stamp its frames
+            self.counts["repeated_stamps"] += 1
+            if self.counts["repeated_stamps"] in (1, 1000):
+                self.get_logger().warning(f"frames with the same stamp {stamp} but other contents ({self.counts['repeated_stamps']} "
+                                          "so far): each is answered as a new frame; set header.stamp in the publisher")
         try:
             frame = stream.contract.frame(pixels, encoding)
         except ValueError as error:
@@ -374,25 +390,24 @@ class HeadNode(Node):
         reason = stream.restart_reason(stamp, episode, layout)
         if reason is not None:
             self._restarted(reason, stream.layout, layout)
-        self._answer(stream.push(frame, stamp, episode, layout, restart=reason is not None, transport=transport),
-                     msg.header.stamp, start)
+        self._answer(stream.push(frame, stamp, episode, layout, restart=reason is not None, transport=transport,
+                                 frame_id=msg.header.frame_id, data=msg.data), msg.header.stamp, start)
 
     def _stream(self) -> FrameStream:
         """The frame stack for the serving policy's contract (a head with another contract starts a new one)."""
         contract = self.policy.contract
-        if self.stream is None or self.stream.contract != contract:
-            if self.stream is not None:
-                self.restarts["contract"] += 1
-            self.stream = FrameStream(contract, round(self.stack_timeout_s * 1e9))
+        if self.stream is None or self.stream.contract != contract:  # its first frame counts the restart, once
+            self.stream = FrameStream(contract, round(self.stack_timeout_s * 1e9),
+                                      first="first" if self.stream is None else "contract")
         return self.stream
 
     def _restarted(self, reason: str, old: Layout | None, new: Layout) -> None:
         self.restarts[reason] += 1
-        if reason == "size":
-            n = self.restarts[reason]
-            if n == 1 or n % 1000 == 0:
-                self.get_logger().warning(f"frame {reason} changed mid-stream ({old[1]}x{old[0]} {old[2]} -> "
-                                          f"{new[1]}x{new[0]} {new[2]}; {n} so far): the stack restarts")
+        n = self.restarts[reason]
+        if reason in ("size", "backwards") and (n == 1 or n % 1000 == 0):
+            what = (f"frame size changed mid-stream ({old[1]}x{old[0]} {old[2]} -> {new[1]}x{new[0]} {new[2]}"
+                    if reason == "size" else "frame stamps went backwards (")
+            self.get_logger().warning(f"{what}; {n} so far): the stack restarts")
 
     def _answer(self, obs: np.ndarray, stamp, start: float) -> None:
         """The policy's action for ``obs`` as a Joy stamped ``stamp`` (none for non-finite logits)."""

@@ -92,3 +92,28 @@ def assert_same_steps(got: list[dict], want: list[dict], logits_atol: float = 1e
 
 def action_shares(steps: list[dict], n_actions: int) -> np.ndarray:
     return np.bincount([s["action"] for s in steps], minlength=n_actions) / max(1, len(steps))
+
+
+def ros_trace(env, head, teacher, ckpt, n: int, seed: int, env_params: dict | None = None,
+              head_params: dict | None = None):
+    """The first ``n`` whole episodes over ROS that the listener saw from their first step on:
+    (episodes, their steps, the episode results, head_node's diagnostics once they count every answer)."""
+    from vkd_train.launch.ros_eval import RosLoop
+
+    loop = RosLoop(env, head, teacher, ckpt, seed=seed, episodes=0, attach=StepTrace,
+                   env_params={"resend_s": 60.0, **(env_params or {})}, head_params=head_params)
+    episodes = range(loop.first_episode, loop.first_episode + n)
+    try:
+        loop.spin_until(lambda: {int(e["episode"]) for e in loop.episodes} >= set(episodes), 300, f"episodes {episodes}")
+        lengths = {int(e["episode"]): int(e["length"]) for e in loop.episodes}
+        total = sum(lengths[k] for k in episodes)
+        loop.spin_until(lambda: len(loop.attached.steps(episodes)) >= total, 30, "every transition")
+        # a step's answer and its transition travel on two topics: the last answers may still be on the way
+        # (one writer, in order: once the last step's answer is here, every earlier one is)
+        loop.spin_until(lambda: loop.attached.steps(episodes)[-1]["action"] is not None, 10, "the last step's answer")
+        got = loop.attached.steps(episodes)
+        answered = lambda: int(loop.diagnostics.get("vkd/head_node", {}).get("actions", 0))  # noqa: E731
+        loop.spin_until(lambda: answered() >= total, 10, "head diagnostics counting every answer")  # 1 Hz
+        return episodes, got, list(loop.episodes), dict(loop.diagnostics["vkd/head_node"])
+    finally:
+        loop.close()

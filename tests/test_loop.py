@@ -9,27 +9,9 @@ from __future__ import annotations
 import pytest
 
 from models import N_ACTIONS, make_models
-from steptrace import StepTrace, action_shares, assert_same_steps
+from steptrace import action_shares, assert_same_steps, ros_trace
 from vkd_policy import load_policy
-from vkd_train.launch.ros_eval import RosLoop
 from vkd_train.learn.evaluation import trace
-
-
-def ros_trace(env, head, teacher, ckpt, n: int, seed):
-    """The first ``n`` whole episodes over ROS that the listener saw from their first step on."""
-    loop = RosLoop(env, head, teacher, ckpt, seed=seed, episodes=0, attach=StepTrace, env_params={"resend_s": 60.0})
-    episodes = range(loop.first_episode, loop.first_episode + n)
-    try:
-        loop.spin_until(lambda: {int(e["episode"]) for e in loop.episodes} >= set(episodes), 300, f"episodes {episodes}")
-        lengths = {int(e["episode"]): int(e["length"]) for e in loop.episodes}
-        total = sum(lengths[k] for k in episodes)
-        loop.spin_until(lambda: len(loop.attached.steps(episodes)) >= total, 30, "every transition")
-        # a step's answer and its transition travel on two topics: the last answers may still be on the way
-        # (one writer, in order: once the last step's answer is here, every earlier one is)
-        loop.spin_until(lambda: loop.attached.steps(episodes)[-1]["action"] is not None, 10, "the last step's answer")
-        return episodes, loop.attached.steps(episodes), loop.episodes
-    finally:
-        loop.close()
 
 
 @pytest.mark.ros
@@ -40,7 +22,7 @@ def test_every_step_over_ros_equals_in_process(tmp_path, env, head):
     home = make_models(tmp_path, env=env, heads=() if head == "teacher" else (head,))
     teacher = home / f"models/teachers/{env}_seed0.pt"
     ckpt = None if head == "teacher" else home / f"models/heads/{env}_seed0_{head}.pt"
-    episodes, got, results = ros_trace(env, head, teacher, ckpt, 2 if env == "cartpole" else 3, seed=11)
+    episodes, got, results, _ = ros_trace(env, head, teacher, ckpt, 2 if env == "cartpole" else 3, seed=11)
     policy = load_policy(ckpt or teacher, teacher=teacher if ckpt else None)
     want = trace(policy, env, len(episodes), seed=11, first=episodes.start)
     assert min(action_shares(want, N_ACTIONS[env])) >= 0.1  # the comparison can see a wrong frame

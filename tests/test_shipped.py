@@ -81,15 +81,16 @@ def test_the_documented_command_serves_the_shipped_angle_head(procs, client, env
     environ = {k: v for k, v in os.environ.items() if k != "VKD_HOME"}
     # the env first: lockstep, it waits for a policy, so this client matches it before episode 0 can end
     frame_args = ["-p", "publish:=frames", "-p", "frame_format:=rgb8"] if frames else []
-    procs.start([ROS2, "run", "vkd_env", "env_node", "--ros-args", "-p", f"env:={env}", "-p", "episodes:=2",
+    n = 1 if frames else 2  # full-size frames render with gymnasium's renderer: one episode is enough
+    procs.start([ROS2, "run", "vkd_env", "env_node", "--ros-args", "-p", f"env:={env}", "-p", f"episodes:={n}",
                  "-p", f"seed:={entry['eval_seed']}", *frame_args], env=environ)
     client.spin_until(lambda: client.observations or client.node.count_publishers("/vkd/image"), 60, "the env")
     client.spin(1.0)  # the episode writer matched too (discovery of one participant's writers comes together)
     head_args = ["-p", "head:=angle"] + ([] if env == "cartpole" else ["-p", f"env:={env}"]) + (
         ["-p", "input:=frames"] if frames else [])
     head = procs.start([ROS2, "run", "vkd_policy", "head_node", "--ros-args", *head_args], env=environ)
-    client.spin_until(lambda: len(client.episodes) >= 2, 120, "two episodes")
-    assert [float(e["return"]) for e in client.episodes[:2]] == _shipped_returns(entry)[:2]
+    client.spin_until(lambda: len(client.episodes) >= n, 120, f"{n} episodes")
+    assert [float(e["return"]) for e in client.episodes[:n]] == _shipped_returns(entry)[:n]
     client.spin_until(lambda: "vkd/head_node" in client.diagnostics, 10, "the head's diagnostics")
     assert client.diagnostics["vkd/head_node"]["head"] == "angle"
     assert int(client.diagnostics["vkd/head_node"]["actions"]) >= 1

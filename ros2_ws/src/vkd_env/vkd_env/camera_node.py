@@ -38,7 +38,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rclpy.duration import Duration
 from rclpy.exceptions import InvalidTopicNameException
@@ -48,7 +47,7 @@ from sensor_msgs.msg import CompressedImage, Image
 
 from vkd_env.errors import VkdError
 from vkd_env.images import frame_to_compressed, frame_to_image
-from vkd_env.spin import declare_checked, ignore_stop_signals, init_with_stop_flag, one_line, publish_status, spin_until
+from vkd_env.spin import declare_checked, publish_status, run_node, serve_until_done, spin_until
 from vkd_env.topics import COMPRESSED_SUFFIX, IMAGE_TOPIC, OBS_QOS
 
 os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")  # FFmpeg quiet: a bad source is reported in one line
@@ -342,26 +341,7 @@ class CameraNode(Node):
 
 
 def main(args: list[str] | None = None) -> int:
-    # SIGINT/SIGTERM only set `stop` (rclpy's handlers would shut the context down under a running
-    # callback, whose publish then fails with a FATAL line); the context ends after spinning stopped
-    stop = init_with_stop_flag(args)
-    try:
-        node = CameraNode()
-    except VkdError as error:  # a bad parameter or source: one line naming it, no traceback
-        print(f"camera_node: error: {one_line(error)}", file=sys.stderr)
-        rclpy.try_shutdown()
-        ignore_stop_signals()
-        return 2
-    try:
-        spin_until(node, lambda: node.done or stop.is_set())
-        if node.done and not stop.is_set():
-            node.linger(stop=stop)
-    finally:
-        node.close()
-        node.destroy_node()
-        rclpy.try_shutdown()
-        ignore_stop_signals()
-    return 0
+    return run_node("camera_node", CameraNode, args, serve_until_done)
 
 
 if __name__ == "__main__":

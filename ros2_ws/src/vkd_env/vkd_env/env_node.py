@@ -54,7 +54,6 @@ import time
 from collections import deque
 
 import numpy as np
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.duration import Duration
 from rclpy.event_handler import SubscriptionEventCallbacks
@@ -65,7 +64,7 @@ from std_srvs.srv import Trigger
 from vkd_env.envs import ENV_IDS, MAX_STEPS, PixelEnv
 from vkd_env.errors import VkdError
 from vkd_env.images import frame_to_compressed, frame_to_image
-from vkd_env.spin import declare_checked, ignore_stop_signals, init_with_stop_flag, one_line, publish_status, spin_until
+from vkd_env.spin import declare_checked, publish_status, run_node, serve_until_done, spin_until
 from vkd_env.topics import (ACTION_QOS, ACTION_TOPIC, COMPRESSED_SUFFIX, EPISODE_QOS, EPISODE_TOPIC, IMAGE_TOPIC,
                             OBS_QOS, OBS_TOPIC, RESET_SERVICE, TRANSITION_FIELDS, TRANSITION_TOPIC, ns_to_stamp,
                             observation_to_image, stamp_to_ns)
@@ -358,25 +357,7 @@ class EnvNode(Node):
 
 
 def main(args: list[str] | None = None) -> int:
-    # SIGINT/SIGTERM only set `stop` (rclpy's handlers would shut the context down under a running
-    # callback, whose publish then fails with a FATAL line); the context ends after spinning stopped
-    stop = init_with_stop_flag(args)
-    try:
-        node = EnvNode()
-    except VkdError as error:  # a bad parameter: one line naming it, no traceback
-        print(f"env_node: error: {one_line(error)}", file=sys.stderr)
-        rclpy.try_shutdown()
-        ignore_stop_signals()
-        return 2
-    try:
-        spin_until(node, lambda: node.done or stop.is_set())
-        if node.done and not stop.is_set():
-            node.linger(stop=stop)
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
-        ignore_stop_signals()
-    return 0
+    return run_node("env_node", EnvNode, args, serve_until_done)
 
 
 if __name__ == "__main__":

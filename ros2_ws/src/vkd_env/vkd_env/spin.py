@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import os
 import signal
+import sys
 import threading
 from typing import Callable
 
@@ -200,3 +201,41 @@ def try_publish(node, publisher, msg, counts: dict, key: str = "publish_failed")
                 f"{' '.join(str(error).split())[:200]}); a reliable subscriber is not reading (stalled?); "
                 "the message is dropped and the node keeps serving")
         return False
+
+
+def run_node(name: str, make: Callable, args: list[str] | None = None,
+             serve: Callable | None = None) -> int:
+    """A node's ``main``: init with a stop flag, ``make()`` the node (a ``VkdError``, e.g. a bad
+    parameter, prints one line ``<name>: error: ...`` and returns 2), ``serve(node, stop)`` (default:
+    spin until SIGINT/SIGTERM), then close (``node.close()`` if it has one), destroy and shut down;
+    returns 0. SIGINT/SIGTERM only set ``stop``: rclpy's own handlers would shut the context down under
+    a running callback, whose publish then fails with a FATAL line."""
+    from vkd_env.errors import VkdError
+
+    stop = init_with_stop_flag(args)
+    try:
+        node = make()
+    except VkdError as error:
+        print(f"{name}: error: {one_line(error)}", file=sys.stderr)
+        rclpy.try_shutdown()
+        ignore_stop_signals()
+        return 2
+    try:
+        if serve is None:
+            spin_until(node, stop.is_set)
+        else:
+            serve(node, stop)
+    finally:
+        if callable(getattr(node, "close", None)):
+            node.close()
+        node.destroy_node()
+        rclpy.try_shutdown()
+        ignore_stop_signals()
+    return 0
+
+
+def serve_until_done(node, stop: threading.Event) -> None:
+    """For a node with ``done`` and ``linger(stop=)``: spin until done or stopped; when done, linger."""
+    spin_until(node, lambda: node.done or stop.is_set())
+    if node.done and not stop.is_set():
+        node.linger(stop=stop)

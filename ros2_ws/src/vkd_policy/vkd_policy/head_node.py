@@ -50,7 +50,6 @@ from pathlib import Path
 from typing import Callable
 
 import numpy as np
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.exceptions import NameValidationException
@@ -62,8 +61,7 @@ from vkd_env.contract import FrameStack, ObservationContract
 from vkd_env.envs import ENV_IDS
 from vkd_env.errors import VkdError
 from vkd_env.images import KINDS, compressed_to_array, image_to_array
-from vkd_env.spin import (declare_checked, ignore_stop_signals, init_with_stop_flag, one_line, param_problem,
-                          publish_status, spin_until, try_publish)
+from vkd_env.spin import declare_checked, one_line, param_problem, publish_status, run_node, try_publish
 from vkd_env.topics import (ACTION_QOS, ACTION_TOPIC, COMPRESSED_SUFFIX, IMAGE_TOPIC, OBS_SUB_QOS, OBS_TOPIC,
                             image_to_observation, stamp_to_ns)
 from vkd_policy import paths
@@ -456,24 +454,7 @@ def _reason(error: Exception) -> str:
 
 
 def main(args: list[str] | None = None) -> int:
-    # SIGINT/SIGTERM only set `stop`: rclpy's handlers would shut the context down under a running
-    # callback (its publish then fails: "[FATAL] ... publisher's context is invalid") or raise
-    # KeyboardInterrupt wherever the main thread is. The context ends after spinning has stopped.
-    stop = init_with_stop_flag(args)
-    try:
-        node = HeadNode()
-    except VkdError as error:  # a bad parameter value: one line naming it, exit code 2
-        print(f"head_node: error: {one_line(error)}", file=sys.stderr)
-        rclpy.try_shutdown()
-        ignore_stop_signals()
-        return 2
-    try:
-        spin_until(node, stop.is_set)
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
-        ignore_stop_signals()
-    return 0
+    return run_node("head_node", HeadNode, args)
 
 
 if __name__ == "__main__":

@@ -39,7 +39,6 @@ from pathlib import Path
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
-from rclpy.duration import Duration
 from rclpy.exceptions import InvalidTopicNameException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -47,7 +46,7 @@ from sensor_msgs.msg import CompressedImage, Image
 
 from vkd_env.errors import VkdError
 from vkd_env.images import frame_to_compressed, frame_to_image
-from vkd_env.spin import declare_checked, publish_status, run_node, serve_until_done, spin_until
+from vkd_env.spin import declare_checked, linger, publish_status, run_node, serve_until_done
 from vkd_env.topics import COMPRESSED_SUFFIX, IMAGE_TOPIC, OBS_QOS
 
 os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")  # FFmpeg quiet: a bad source is reported in one line
@@ -311,17 +310,11 @@ class CameraNode(Node):
         self.get_logger().info(f"end of {self.spec!r}: {self.counts['frames']} frames published in "
                                f"{self.pass_ + 1} pass(es)")
 
-    def linger(self, spin_s: float = 0.5, ack_s: float = 5.0, stop=None) -> None:
+    def linger(self, stop) -> None:
         """After the last frame: final diagnostics, then wait (bounded) until every reliable subscriber
         has acknowledged the frames."""
         self._publish_diagnostics()
-        end = time.monotonic() + spin_s
-        stopped = (lambda: False) if stop is None else stop.is_set
-        if spin_until(self, lambda: time.monotonic() > end or stopped(), period=0.05) or stopped():
-            return
-        for pub in (self.image_pub, self.compressed_pub):
-            if pub is not None and not pub.wait_for_all_acked(Duration(seconds=ack_s)):
-                self.get_logger().warning(f"leaving with unacknowledged frames on {pub.topic_name} after {ack_s:g} s")
+        linger(self, [pub for pub in (self.image_pub, self.compressed_pub) if pub is not None], stop, spin_s=0.5)
 
     def _publish_diagnostics(self) -> None:
         now = time.monotonic()

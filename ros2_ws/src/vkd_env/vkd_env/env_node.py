@@ -55,7 +55,6 @@ from collections import deque
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from rclpy.duration import Duration
 from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.node import Node
 from sensor_msgs.msg import CompressedImage, Image, JointState, Joy
@@ -64,7 +63,7 @@ from std_srvs.srv import Trigger
 from vkd_env.envs import ENV_IDS, MAX_STEPS, PixelEnv
 from vkd_env.errors import VkdError
 from vkd_env.images import frame_to_compressed, frame_to_image
-from vkd_env.spin import declare_checked, publish_status, run_node, serve_until_done, spin_until
+from vkd_env.spin import declare_checked, linger, publish_status, run_node, serve_until_done
 from vkd_env.topics import (ACTION_QOS, ACTION_TOPIC, COMPRESSED_SUFFIX, EPISODE_QOS, EPISODE_TOPIC, IMAGE_TOPIC,
                             OBS_QOS, OBS_TOPIC, RESET_SERVICE, TRANSITION_FIELDS, TRANSITION_TOPIC, ns_to_stamp,
                             observation_to_image, stamp_to_ns)
@@ -328,17 +327,11 @@ class EnvNode(Node):
         response.success, response.message = True, f"episode {self.episode} started (seed {self.seed + self.episode})"
         return response
 
-    def linger(self, spin_s: float = 1.0, ack_s: float = 5.0, stop=None) -> None:
+    def linger(self, stop) -> None:
         """After the last episode: final diagnostics, a moment for late subscribers, then wait (bounded)
         until every reliable subscriber has acknowledged the episode results and transitions."""
         self._publish_diagnostics()
-        end = time.monotonic() + spin_s
-        stopped = (lambda: False) if stop is None else stop.is_set
-        if spin_until(self, lambda: time.monotonic() > end or stopped(), period=0.05) or stopped():
-            return
-        for pub in (self.episode_pub, self.transition_pub):
-            if not pub.wait_for_all_acked(Duration(seconds=ack_s)):
-                self.get_logger().warning(f"leaving with unacknowledged messages on {pub.topic_name} after {ack_s:g} s")
+        linger(self, (self.episode_pub, self.transition_pub), stop, spin_s=1.0)
 
     def _publish_diagnostics(self) -> None:
         now = time.monotonic()

@@ -11,9 +11,11 @@ import os
 import signal
 import sys
 import threading
+import time
 from typing import Callable
 
 import rclpy
+from rclpy.duration import Duration
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 
 # ``rclpy.spin_once(node)`` adds the node to an executor and removes it again on every call, which
@@ -203,13 +205,14 @@ def try_publish(node, publisher, msg, counts: dict, key: str = "publish_failed")
         return False
 
 
-def run_node(name: str, make: Callable, args: list[str] | None = None,
-             serve: Callable | None = None) -> int:
+def run_node(name: str, make: Callable, args: list[str] | None = None, serve: Callable | None = None,
+             finish: Callable | None = None) -> int:
     """A node's ``main``: init with a stop flag, ``make()`` the node (a ``VkdError``, e.g. a bad
     parameter, prints one line ``<name>: error: ...`` and returns 2), ``serve(node, stop)`` (default:
-    spin until SIGINT/SIGTERM), then close (``node.close()`` if it has one), destroy and shut down;
-    returns 0. SIGINT/SIGTERM only set ``stop``: rclpy's own handlers would shut the context down under
-    a running callback, whose publish then fails with a FATAL line."""
+    spin until SIGINT/SIGTERM), then ``finish(node, stop)`` (default: ``node.close()`` if it has one),
+    destroy and shut down. Returns ``finish``'s exit code (default 0). SIGINT/SIGTERM only set ``stop``:
+    rclpy's own handlers would shut the context down under a running callback, whose publish then
+    fails with a FATAL line."""
     from vkd_env.errors import VkdError
 
     stop = init_with_stop_flag(args)
@@ -220,22 +223,36 @@ def run_node(name: str, make: Callable, args: list[str] | None = None,
         rclpy.try_shutdown()
         ignore_stop_signals()
         return 2
+    code = 0
     try:
         if serve is None:
             spin_until(node, stop.is_set)
         else:
             serve(node, stop)
     finally:
-        if callable(getattr(node, "close", None)):
+        if finish is not None:
+            code = finish(node, stop)
+        elif callable(getattr(node, "close", None)):
             node.close()
         node.destroy_node()
         rclpy.try_shutdown()
         ignore_stop_signals()
-    return 0
+    return code
 
 
 def serve_until_done(node, stop: threading.Event) -> None:
-    """For a node with ``done`` and ``linger(stop=)``: spin until done or stopped; when done, linger."""
+    """For a node with ``done`` and ``linger(stop)``: spin until done or stopped; when done, linger."""
     spin_until(node, lambda: node.done or stop.is_set())
     if node.done and not stop.is_set():
-        node.linger(stop=stop)
+        node.linger(stop)
+
+
+def linger(node, publishers, stop: threading.Event, spin_s: float, ack_s: float = 5.0) -> None:
+    """After a node's last message: spin ``spin_s`` for late subscribers (unless ``stop`` is set), then
+    wait (at most ``ack_s`` each) until every reliable subscriber of ``publishers`` has acknowledged."""
+    end = time.monotonic() + spin_s
+    if spin_until(node, lambda: time.monotonic() > end or stop.is_set(), period=0.05) or stop.is_set():
+        return
+    for pub in publishers:
+        if not pub.wait_for_all_acked(Duration(seconds=ack_s)):
+            node.get_logger().warning(f"leaving with unacknowledged messages on {pub.topic_name} after {ack_s:g} s")

@@ -21,12 +21,11 @@ import sys
 import time
 
 import numpy as np
-import rclpy
 from rclpy.node import Node
 from sensor_msgs.msg import Image, Joy
 
 from vkd_env.errors import VkdError
-from vkd_env.spin import declare_checked, ignore_stop_signals, init_with_stop_flag, one_line, spin_until
+from vkd_env.spin import declare_checked, run_node, spin_until
 from vkd_env.topics import ACTION_QOS, ACTION_TOPIC, OBS_QOS, OBS_TOPIC, observation_to_image, stamp_to_ns
 
 MODES = ("lockstep", "rate")
@@ -139,26 +138,19 @@ class PlayerNode(Node):
         return line, warnings
 
 
-def main(args: list[str] | None = None) -> int:
-    stop = init_with_stop_flag(args)  # SIGINT/SIGTERM only set a flag: no traceback wherever they land
-    try:
-        node = PlayerNode()
-    except VkdError as error:
-        print(f"player: error: {one_line(error)}", file=sys.stderr)
-        rclpy.try_shutdown()
-        ignore_stop_signals()
-        return 2
-    try:
-        spin_until(node, lambda: node.done or stop.is_set())
-    finally:
-        line, warnings = node.summary(interrupted=stop.is_set() and not node.done)
-        print(line, flush=True)
-        for warning in warnings:
-            print(warning, file=sys.stderr, flush=True)
-        node.destroy_node()
-        rclpy.try_shutdown()
-        ignore_stop_signals()
+def _report(node: PlayerNode, stop) -> int:
+    """The summary line (and warnings); exit code 1 if no frame was answered."""
+    line, warnings = node.summary(interrupted=stop.is_set() and not node.done)
+    print(line, flush=True)
+    for warning in warnings:
+        print(warning, file=sys.stderr, flush=True)
     return 0 if node.answers else 1
+
+
+def main(args: list[str] | None = None) -> int:
+    # SIGINT/SIGTERM only set a flag: no traceback wherever they land
+    return run_node("player", PlayerNode, args, serve=lambda node, stop: spin_until(node, lambda: node.done or stop.is_set()),
+                    finish=_report)
 
 
 if __name__ == "__main__":

@@ -20,7 +20,6 @@ from __future__ import annotations
 import sys
 
 import numpy as np
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.node import Node
 from rclpy.serialization import serialize_message
@@ -29,8 +28,7 @@ from sensor_msgs.msg import Image, JointState, Joy
 from vkd_env.topics import (ACTION_QOS, ACTION_TOPIC, EPISODE_SUB_QOS, EPISODE_TOPIC, OBS_SUB_QOS, OBS_TOPIC,
                               TRANSITION_TOPIC, image_to_observation, stamp_to_ns)
 from vkd_env.errors import VkdError
-from vkd_env.spin import (declare_checked, ignore_stop_signals, init_with_stop_flag, one_line, publish_status, spin_until,
-                          try_publish)
+from vkd_env.spin import declare_checked, publish_status, run_node, spin_until, try_publish
 from vkd_train.bags import schema as bf
 
 
@@ -245,22 +243,9 @@ def main(args: list[str] | None = None) -> int:
     import signal
 
     signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a file-size limit surfaces as an OSError, not a kill
-    stop = init_with_stop_flag(args)  # a signal never lands inside a bag write
-    try:
-        node = RecorderNode()
-    except VkdError as error:
-        print(f"recorder: error: {one_line(error)}", file=sys.stderr)
-        rclpy.try_shutdown()
-        return 2
-    code = 0
-    try:
-        spin_until(node, lambda: node.finished or stop.is_set())
-    finally:
-        code = node.close()
-        node.destroy_node()
-        rclpy.try_shutdown()
-        ignore_stop_signals()
-    return code
+    # a signal never lands inside a bag write; close() finishes the bag and gives the exit code
+    return run_node("recorder", RecorderNode, args, serve=lambda node, stop: spin_until(node, lambda: node.finished or stop.is_set()),
+                    finish=lambda node, _stop: node.close())
 
 
 if __name__ == "__main__":

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Installs vkd's small `ros2` command into the venv, unless a real ros2cli is present,
+# Installs vkd's small `ros2` command into the venv (its verbs stay in tools/ros2verbs/), unless a real ros2cli is present,
 # and hooks the workspace overlay into the venv's activate script. Idempotent.
 set -euo pipefail
 venv="${1:?usage: install_shim.sh VENV}"
@@ -20,9 +20,13 @@ if [ -n "$real_ros2" ]; then
     echo "vkd: using the real ROS 2 CLI ($real_ros2); not installing the vkd ros2 command"
     rm -f "$venv/bin/ros2"
 else
-    { echo "#!$(cd "$venv" && pwd)/bin/python"; tail -n +2 "$root/tools/ros2"; } > "$venv/bin/ros2"
+    # The verbs stay in the repository (tools/ros2verbs/): the installed copy is told where they are.
+    { echo "#!$(cd "$venv" && pwd)/bin/python"
+      tail -n +2 "$root/tools/ros2" | sed "s|^VERBS_HOME = None .*|VERBS_HOME = \"$root/tools\"  # set by install_shim.sh|"
+    } > "$venv/bin/ros2"
+    grep -q "^VERBS_HOME = \"$root/tools\"" "$venv/bin/ros2" || { echo "vkd: could not set VERBS_HOME in $venv/bin/ros2" >&2; exit 1; }
     chmod +x "$venv/bin/ros2"
-    echo "vkd: installed $venv/bin/ros2 (ros2 run; ros2cli is not available from the package index)"
+    echo "vkd: installed $venv/bin/ros2 (run, param, node, topic, service, lifecycle; verbs from $root/tools/ros2verbs)"
 fi
 
 # 2. The activate hook (replaced as a block, so re-running never duplicates it).

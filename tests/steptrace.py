@@ -18,7 +18,7 @@ from vkd_train.learn.evaluation import observation_sha256
 class StepTrace:
     """Observations (by stamp), actions (by stamp) and applied transitions seen on ``node``."""
 
-    def __init__(self, node, prefix: str = "/vkd"):
+    def __init__(self, node, prefix: str = "vkd"):
         self.observations: dict[int, list[str]] = {}  # stamp -> hashes of every copy published
         self.actions: dict[int, list[tuple[str, list[float], list[int]]]] = {}  # stamp -> (head, logits, buttons)
         self.transitions: list[tuple[int, int, int, float, int]] = []  # (stamp, episode, t, reward, applied action)
@@ -95,13 +95,14 @@ def action_shares(steps: list[dict], n_actions: int) -> np.ndarray:
 
 
 def ros_trace(env, head, teacher, ckpt, n: int, seed: int, env_params: dict | None = None,
-              head_params: dict | None = None):
+              head_params: dict | None = None, **loop_options):
     """The first ``n`` whole episodes over ROS that the listener saw from their first step on:
-    (episodes, their steps, the episode results, head_node's diagnostics once they count every answer)."""
+    (episodes, their steps, the episode results, head_node's diagnostics once they count every answer).
+    ``loop_options`` go to :class:`RosLoop` (``namespace``, ``domain``)."""
     from vkd_train.launch.ros_eval import RosLoop
 
     loop = RosLoop(env, head, teacher, ckpt, seed=seed, episodes=0, attach=StepTrace,
-                   env_params={"resend_s": 60.0, **(env_params or {})}, head_params=head_params)
+                   env_params={"resend_s": 60.0, **(env_params or {})}, head_params=head_params, **loop_options)
     episodes = range(loop.first_episode, loop.first_episode + n)
     try:
         loop.spin_until(lambda: {int(e["episode"]) for e in loop.episodes} >= set(episodes), 300, f"episodes {episodes}")

@@ -34,8 +34,10 @@ def teacher(tmp_path_factory):
 @pytest.fixture(scope="module")
 def recorded(teacher, tmp_path_factory):
     out = tmp_path_factory.mktemp("bags") / "rec"
+    # in a namespace: the nodes talk on /rec/vkd/..., the bag holds the root names (/vkd/observation, ...)
     done = subprocess.run([VKD, "record", "--teacher", str(teacher), "--env", "cartpole", "--episodes", "4",
-                           "--out", str(out), "--seed", "3"], capture_output=True, text=True, timeout=180)
+                           "--out", str(out), "--seed", "3", "--namespace", "/rec"], capture_output=True, text=True,
+                          timeout=180)
     assert done.returncode == 0, done.stdout + done.stderr
     return out
 
@@ -248,13 +250,16 @@ ROOT = Path(__file__).resolve().parents[1]
 SAMPLE = ROOT / "bags" / "samples" / "acrobot_seed0_3ep"
 
 
-def _play(procs, tmp_path, bag, env_name, home, *mode):
-    """``vkd bag play BAG`` against a head_node serving the teacher; (stdout, stderr, exit code)."""
+def _play(procs, tmp_path, bag, env_name, home, *mode, namespace=None):
+    """``vkd bag play BAG`` against a head_node serving the teacher; (stdout, stderr, exit code).
+    ``namespace``: both in it (``-r __ns:=`` and ``--namespace``)."""
     env = dict(os.environ, VKD_HOME=str(home))
+    ns_head, ns_play = (["-r", f"__ns:={namespace}"], ["--namespace", namespace]) if namespace else ([], [])
     with open(tmp_path / "head_node.log", "w") as log:
-        head = procs.start([ROS2, "run", "vkd_policy", "head_node", "--ros-args", "-p", "head:=teacher",
+        head = procs.start([ROS2, "run", "vkd_policy", "head_node", "--ros-args", *ns_head, "-p", "head:=teacher",
                             "-p", f"env:={env_name}"], env=env, stdout=log)
-    done = subprocess.run([VKD, "bag", "play", str(bag), *mode], env=env, capture_output=True, text=True, timeout=300)
+    done = subprocess.run([VKD, "bag", "play", str(bag), *mode, *ns_play], env=env, capture_output=True, text=True,
+                          timeout=300)
     assert head.poll() is None, (tmp_path / "head_node.log").read_text()
     assert "Traceback" not in done.stdout + done.stderr
     return done.stdout, done.stderr, done.returncode
@@ -264,7 +269,7 @@ def _play(procs, tmp_path, bag, env_name, home, *mode):
 @pytest.mark.slow
 def test_player_replays_a_recorded_bag_in_lockstep_and_every_answer_is_the_recorded_action(procs, recorded,
                                                                                           teacher, tmp_path):
-    out, err, code = _play(procs, tmp_path, recorded, "cartpole", teacher.parents[2])
+    out, err, code = _play(procs, tmp_path, recorded, "cartpole", teacher.parents[2], namespace="/replay")
     steps = len(dataset.load(recorded))
     assert code == 0, out + err
     assert f"answered {steps}/{steps} observations (0 published ones unanswered); action agreement with the " \

@@ -261,8 +261,10 @@ def test_a_stalled_action_reader_is_survived_and_counted(procs, observer, home, 
 
     deadline = time.monotonic() + 240
     while failed() < 3 and time.monotonic() < deadline:
-        frames = int(observer.diag("vkd/head_node").get("frames", "0"))
-        while sent - frames < 200:  # paced by what the head has taken: the observation reader never fills up
+        # paced by what the head has taken (the answers this observer got, or the head's 1 Hz count once its
+        # publishes fail): the observation reader never fills up, and the head never waits for frames
+        frames = max(len(observer.answers), int(observer.diag("vkd/head_node").get("frames", "0")))
+        while sent - frames < 200:
             sent += 1
             msg.header.stamp.sec, msg.header.stamp.nanosec = 10 + sent // 10**9, sent % 10**9
             pub.publish(msg)

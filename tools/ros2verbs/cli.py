@@ -18,7 +18,8 @@ VERBS = (run, param, node, topic, service, lifecycle)
 AVAILABLE = "run, param, node, topic, service, lifecycle"
 INSTEAD = {
     "bag": "use `vkd bag info|play|repair` (bags are rosbag2 directories with MCAP storage)",
-    "launch": "use the `vkd` commands (`vkd record`, `vkd demo`), which start the nodes they need",
+    "launch": "use `vkd launch --namespace /robot1 --head angle` (env_node + head_node in a namespace), "
+              "or `vkd record` / `vkd demo`, which start the nodes they need",
     "pkg": "`ros2 run PKG EXE` works; executables live in ros2_ws/install/PKG/lib/PKG/",
     "interface": "message fields: python -c 'from sensor_msgs.msg import Joy; print(Joy.get_fields_and_field_types())'",
     "action": "vkd's nodes serve no actions (`ros2 node info NODE` lists a node's action servers)",

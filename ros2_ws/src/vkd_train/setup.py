@@ -1,4 +1,6 @@
 """Build script for the vkd_train ament_python package."""
+from glob import glob
+
 from setuptools import find_packages, setup
 
 PACKAGE = "vkd_train"
@@ -10,6 +12,7 @@ setup(
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + PACKAGE]),
         ("share/" + PACKAGE, ["package.xml"]),
+        ("share/" + PACKAGE + "/config", sorted(glob("config/*.yaml"))),  # example --params-file files
     ],
     install_requires=["setuptools"],
     zip_safe=False,

@@ -6,7 +6,7 @@
   ``.jpg``, ``.jpeg`` and ``.bmp`` files in sorted name order), a V4L2 device ``/dev/videoN`` or a
   camera index ``N``. It is opened and its first frame read at start: a source that does not exist,
   does not open or yields no frame is refused with one line naming it and the fix, exit code 2.
-* ``image_topic`` (default ``/vkd/image``, ``sensor_msgs/Image``): one message per frame in
+* ``image_topic`` (default ``vkd/image``, ``sensor_msgs/Image``): one message per frame in
   ``encoding`` (``bgr8`` as OpenCV reads, ``rgb8`` or ``mono8``); with ``compressed:=true`` also
   ``<image_topic>/compressed`` (``sensor_msgs/CompressedImage``, ``compression`` png or jpeg). QoS
   ``OBS_QOS`` (reliable, transient local, depth 1), as env_node's frames: a late subscriber still
@@ -46,7 +46,7 @@ from sensor_msgs.msg import CompressedImage, Image
 
 from vkd_env.errors import VkdError
 from vkd_env.images import frame_to_compressed, frame_to_image
-from vkd_env.spin import declare_checked, linger, publish_status, run_node, serve_until_done
+from vkd_env.spin import check_parameter_names, declare_checked, linger, publish_status, run_node, serve_until_done
 from vkd_env.topics import COMPRESSED_SUFFIX, IMAGE_TOPIC, OBS_QOS
 
 os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")  # FFmpeg quiet: a bad source is reported in one line
@@ -223,6 +223,7 @@ class CameraNode(Node):
         _index_as_text(self, "source")
         p = {name: declare_checked(self, name, default, description, read_only=True, **limits)
              for name, default, description, limits in PARAMETERS}
+        check_parameter_names(self)
         if not p["compressed"] and p["compression"] != "png":
             raise VkdError(f"parameter compression={p['compression']!r} has no effect without compressed:=true",
                            "add -p compressed:=true, or leave compression out")
@@ -235,7 +236,7 @@ class CameraNode(Node):
                                    if self.compression else None)
         except InvalidTopicNameException:
             raise VkdError(f"parameter image_topic={p['image_topic']!r} is not a valid topic name",
-                           "pass -p image_topic:=/some/topic (default /vkd/image)") from None
+                           "pass -p image_topic:=/some/topic (default vkd/image)") from None
         self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self.source = open_source(self.spec)  # last: nothing after it can fail and leave it open
 

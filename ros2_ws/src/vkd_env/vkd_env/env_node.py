@@ -2,7 +2,7 @@
 
 Topic contract (names and QoS in :mod:`vkd_env.topics`; ``docs/topics.md`` has the table):
 
-* ``/vkd/observation`` (``sensor_msgs/Image``, published): the stacked observation of one
+* ``vkd/observation`` (``sensor_msgs/Image``, published): the stacked observation of one
   step, ``encoding="8UC4"``, 84x84, ``step=336``; channel k of a pixel is frame k of the
   stack (oldest first), i.e. ``data`` is the uint8 [84, 84, 4] transpose of the env's
   [4, 84, 84]. ``header.stamp`` is the step's stamp (unique, strictly increasing);
@@ -14,24 +14,24 @@ Topic contract (names and QoS in :mod:`vkd_env.topics`; ``docs/topics.md`` has t
   is sent again once, ``REMATCH_GRACE_S`` later, if still unanswered (counted as ``rematched``): DDS
   matches the two directions of a pair separately, so a policy can receive the observation and answer
   before this node's reader has matched its writer, and that first answer is lost.
-* ``/vkd/image`` (``sensor_msgs/Image``, published with ``publish:=frames|both``): the step's newest
+* ``vkd/image`` (``sensor_msgs/Image``, published with ``publish:=frames|both``): the step's newest
   frame alone, like a camera: ``frame_format:=mono8`` (default) the env's newest 84x84 grey frame
   (``obs[-1]``), ``rgb8`` the full-size render (600x400 CartPole, 500x500 Acrobot). Same stamp, frame
   id and QoS as the stacked observation, and re-sent with it; ``compressed:=true`` adds its lossless
-  PNG form on ``/vkd/image/compressed`` (``sensor_msgs/CompressedImage``). Made by
+  PNG form on ``vkd/image/compressed`` (``sensor_msgs/CompressedImage``). Made by
   :mod:`vkd_env.images`; ``docs/cameras.md`` has the modes.
-* ``/vkd/action`` (``sensor_msgs/Joy``, subscribed): ``buttons[0]`` is the action,
+* ``vkd/action`` (``sensor_msgs/Joy``, subscribed): ``buttons[0]`` is the action,
   ``axes`` may carry the logits; ``header.stamp`` must equal the observation's stamp.
   Reliable, volatile, keep all.
-* ``/vkd/transition`` (``sensor_msgs/JointState``, published): what one step's action led to,
+* ``vkd/transition`` (``sensor_msgs/JointState``, published): what one step's action led to,
   stamped with that step's (the answered observation's) stamp: ``name`` = [reward, terminated,
   truncated, episode, t], ``position`` = their values (t counts from 0 within the episode),
   ``velocity`` = [the action applied].
   Reliable, depth 1000.
-* ``/vkd/episode`` (``diagnostic_msgs/DiagnosticArray``, published): one status per
+* ``vkd/episode`` (``diagnostic_msgs/DiagnosticArray``, published): one status per
   finished episode with keys return, length, terminated, truncated, seed, episode;
   stamped with the episode's last step. Reliable, depth 1000.
-* ``/vkd/reset`` (``std_srvs/Trigger``): abandon the episode (reported with aborted=true)
+* ``vkd/reset`` (``std_srvs/Trigger``): abandon the episode (reported with aborted=true)
   and start the next one.
 * ``/diagnostics``: steps/s, time spent waiting for actions, rejected actions by kind.
 
@@ -46,6 +46,14 @@ every mode: an action answers whatever it saw by that stamp. ``rgb8`` frames exi
 gymnasium's own renderer, so ``frame_format:=rgb8`` renders with it whatever ``renderer`` says (logged
 at start), and the stacked observations then come from the same render as the frames. ``frame_format``
 and ``compressed`` need frames to publish: with ``publish:=stacked`` a non-default value is refused.
+
+A managed (lifecycle) node (``env_node/get_state``, ``change_state``, ...): ``configure`` makes the env
+and resets the next episode, ``activate`` publishes its observation and steps, ``deactivate`` pauses
+(no step, no resend; actions are counted as ``ignored``; ``vkd/reset`` is refused), activating again
+re-sends the pending observation with its stamp, ``cleanup`` ends the episode under way (reported with
+aborted=true) and frees the env, ``shutdown`` exits 0. ``autostart:=true`` (default) walks configure ->
+activate at start, so ``ros2 run vkd_env env_node`` serves at once. Each finished episode is logged at
+INFO with its return and length (``episode 3 (seed 3): return 500 in 500 steps``).
 """
 from __future__ import annotations
 
@@ -56,14 +64,13 @@ from collections import deque
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.event_handler import SubscriptionEventCallbacks
-from rclpy.node import Node
 from sensor_msgs.msg import CompressedImage, Image, JointState, Joy
 from std_srvs.srv import Trigger
 
 from vkd_env.envs import ENV_IDS, MAX_STEPS, PixelEnv
 from vkd_env.errors import VkdError
 from vkd_env.images import frame_to_compressed, frame_to_image
-from vkd_env.spin import declare_checked, linger, publish_status, run_node, serve_until_done
+from vkd_env.spin import ManagedNode, check_parameter_names, declare_checked, linger, publish_status, run_node, serve_until_done
 from vkd_env.topics import (ACTION_QOS, ACTION_TOPIC, COMPRESSED_SUFFIX, EPISODE_QOS, EPISODE_TOPIC, IMAGE_TOPIC,
                             OBS_QOS, OBS_TOPIC, RESET_SERVICE, TRANSITION_FIELDS, TRANSITION_TOPIC, ns_to_stamp,
                             observation_to_image, stamp_to_ns)
@@ -85,11 +92,13 @@ PARAMETERS = (
                       "(a policy that lost it answers then); a wait this long is reported as a pause (s, > 0)",
      dict(low=0.01, high=3600.0)),
     ("publish", "stacked", "what each step publishes: stacked (the 4-frame observation), frames (the newest frame "
-                           "alone, like a camera, on /vkd/image) or both (one stamp)",
+                           "alone, like a camera, on vkd/image) or both (one stamp)",
      dict(choices=CHOICES["publish"])),
     ("frame_format", "mono8", "frames: mono8 (the newest 84x84 grey frame) or rgb8 (the full-size render; "
                               "uses gymnasium's renderer)", dict(choices=CHOICES["frame_format"])),
-    ("compressed", False, "frames: also publish each frame PNG-compressed on /vkd/image/compressed", {}),
+    ("compressed", False, "frames: also publish each frame PNG-compressed on vkd/image/compressed", {}),
+    ("autostart", True, "walk the lifecycle configure -> activate at start (false: stay unconfigured, publishing "
+     "nothing, until configured and activated through env_node/change_state)", {}),
 )
 
 
@@ -129,24 +138,33 @@ def _check_frame_options(p: dict) -> None:
                            "published)", f"add -p publish:=frames (or both), or leave {name} out")
 
 
-class EnvNode(Node):
+class EnvNode(ManagedNode):
+    """The environment over ROS 2; a managed (lifecycle) node: ``configure`` makes the env and resets the
+    next episode, ``activate`` publishes its pending observation and steps, ``deactivate`` pauses (no
+    step: actions are counted as ignored, no resend, realtime ticks skipped; activate re-sends the pending
+    observation with its stamp), ``cleanup`` ends the episode under way (reported aborted, as
+    ``vkd/reset`` does) and frees the env (a new configure starts the next episode), ``shutdown`` exits."""
+
     def __init__(self) -> None:
         super().__init__("env_node")
         p = {name: declare_checked(self, name, default, description, read_only=True, **limits)
              for name, default, description, limits in PARAMETERS}
         _check_frame_options(p)
+        check_parameter_names(self)
         self.env_name, self.seed, self.episodes, self.mode = p["env"], int(p["seed"]), int(p["episodes"]), p["mode"]
         self.publish_mode, self.compressed = p["publish"], bool(p["compressed"])
         self.frame_format = None if self.publish_mode == "stacked" else p["frame_format"]
-        rgb = self.frame_format == "rgb8"  # full-size frames exist only from gymnasium's renderer
-        self.renderer = "gymnasium" if rgb else p["renderer"]
-        self.env = PixelEnv(self.env_name, renderer=self.renderer, render_mode="rgb_array" if rgb else None)
-        self.n_actions = int(self.env.action_space.n)
+        self.rgb = self.frame_format == "rgb8"  # full-size frames exist only from gymnasium's renderer
+        self.renderer = "gymnasium" if self.rgb else p["renderer"]
+        self.env: PixelEnv | None = None  # made by configure, freed by cleanup
+        self.active = False
+        self.n_actions = 0
 
         # one publisher per topic this mode serves; a step's messages go out (and are re-sent) together
         self.pubs = {topic: self.create_publisher(kind, topic, OBS_QOS)
                      for topic, kind in served_topics(self.publish_mode, self.compressed).items()}
         self.pending_msgs: dict[str, Image | CompressedImage] = {}
+        self.pending: int | None = None
         self.episode_pub = self.create_publisher(DiagnosticArray, EPISODE_TOPIC, EPISODE_QOS)
         self.transition_pub = self.create_publisher(JointState, TRANSITION_TOPIC, EPISODE_QOS)
         self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
@@ -155,7 +173,7 @@ class EnvNode(Node):
         self.create_service(Trigger, RESET_SERVICE, self._on_reset)
 
         self.counts = {"steps": 0, "episodes": 0, "stale": 0, "duplicate": 0, "out_of_range": 0, "malformed": 0,
-                       "missed_deadlines": 0, "resent": 0, "rematched": 0, "pauses": 0}
+                       "missed_deadlines": 0, "resent": 0, "rematched": 0, "pauses": 0, "ignored": 0}
         self._rematch: tuple[float, int] | None = None  # (when, stamp): resend after a new action publisher
         self.resend_s = float(p["resend_s"])
         self.longest_pause_s = 0.0
@@ -167,7 +185,6 @@ class EnvNode(Node):
         self._diag_t, self._diag_steps = time.monotonic(), 0
         self.done = False
         self.episode = 0
-        self._start_episode()
         if self.mode == "realtime":
             self.period = 1.0 / float(p["rate_hz"])
             self.held_action = 0
@@ -175,14 +192,65 @@ class EnvNode(Node):
             self.create_timer(self.period, self._on_tick)
         self.create_timer(1.0, self._publish_diagnostics)
         self.create_timer(min(0.25, self.resend_s / 2), self._on_watchdog)
-        what = {"stacked": "stacked observations", "frames": f"{self.frame_format} frames",
-                "both": f"stacked observations and {self.frame_format} frames"}[self.publish_mode]
-        what += " (and their PNG)" if self.compressed else ""
-        self.get_logger().info(f"serving {ENV_IDS[self.env_name]} in {self.mode} mode, seed {self.seed}, "
-                               f"episodes {self.episodes or 'forever'}; publishing {what}")
-        if rgb:
-            self.get_logger().info("frame_format rgb8: rendering with gymnasium's renderer (the renderer parameter is "
-                                   "not used), so the stacked observations come from the same render as the frames")
+        self.begin(bool(p["autostart"]))
+
+    # --------------------------------------------------------------------- lifecycle
+    def on_configure(self, state):
+        def configure():
+            self.env = PixelEnv(self.env_name, renderer=self.renderer, render_mode="rgb_array" if self.rgb else None)
+            self.n_actions = int(self.env.action_space.n)
+            if self.episodes and self.episode >= self.episodes:
+                self.done = True
+            else:
+                self._start_episode()  # published once active
+            self.get_logger().info(f"configured {ENV_IDS[self.env_name]}: episode {self.episode} (seed "
+                                   f"{self.seed + self.episode}) waits for activate")
+        return self.guarded("configure", state, configure)
+
+    def on_activate(self, state):
+        def activate():
+            self.active = True
+            now = time.monotonic()
+            self.published_at = self.sent_at = now  # the time inactive was no wait for the policy
+            if self.mode == "realtime":
+                self._next_tick = now + self.period
+            if self.pending is not None and not self.done:
+                self._send_pending()  # the first observation, or the paused one again (same stamp)
+            what = {"stacked": "stacked observations", "frames": f"{self.frame_format} frames",
+                    "both": f"stacked observations and {self.frame_format} frames"}[self.publish_mode]
+            what += " (and their PNG)" if self.compressed else ""
+            self.get_logger().info(f"serving {ENV_IDS[self.env_name]} in {self.mode} mode, seed {self.seed}, "
+                                   f"episodes {self.episodes or 'forever'}; publishing {what}")
+            if self.rgb:
+                self.get_logger().info("frame_format rgb8: rendering with gymnasium's renderer (the renderer parameter "
+                                       "is not used), so the stacked observations come from the same render as the frames")
+        return self.guarded("activate", state, activate)
+
+    def on_deactivate(self, state):
+        def deactivate():
+            self.active = False
+            self.get_logger().info(f"paused at episode {self.episode}, t {self.t}: no step until activated "
+                                   "(actions are counted as ignored)")
+        return self.guarded("deactivate", state, deactivate)
+
+    def on_cleanup(self, state):
+        def cleanup():
+            if self.pending is not None and not self.done:  # the episode under way ends here
+                self._finish_episode(self.pending, terminated=False, truncated=False, aborted=True, start_next=False)
+            self._free()
+        return self.guarded("cleanup", state, cleanup)
+
+    def on_shutdown(self, state):
+        return self.guarded("shutdown", state, self._free)
+
+    def on_error(self, state):
+        return self.guarded("error processing", state, self._free)
+
+    def _free(self) -> None:
+        self.active, self.pending, self.pending_msgs, self._rematch = False, None, {}, None
+        if self.env is not None:
+            self.env.close()
+            self.env = None
 
     # --------------------------------------------------------------------- episode flow
     def _new_stamp(self) -> int:
@@ -196,14 +264,19 @@ class EnvNode(Node):
         self.ep_return, self.t = 0.0, 0
         self._publish_obs(obs)
 
+    t = 0  # the step within the episode (before the first configure: none)
+
     def _publish_obs(self, obs: np.ndarray) -> None:
+        """Make the pending step's messages and publish them (once active, for the first of an episode
+        made by configure)."""
         self.pending = self._new_stamp()
         self.published_at = self.sent_at = time.monotonic()
         rgb = self.env.render() if self.frame_format == "rgb8" else None  # the render behind obs[-1], kept by the env
         self.pending_msgs = frame_messages(obs, rgb, self.pending, f"vkd/{self.env_name}/{self.episode}/{self.t}",
                                            stacked=self.publish_mode != "frames", frame_format=self.frame_format,
                                            compressed=self.compressed)
-        self._send_pending()
+        if self.active:
+            self._send_pending()
 
     def _send_pending(self) -> None:
         """Publish the pending step's messages (again, for a resend: same stamp, same bytes)."""
@@ -212,12 +285,13 @@ class EnvNode(Node):
 
     def _on_action_matched(self, info) -> None:
         """A policy's action writer matched: an answer it sent before this may be lost (see module doc)."""
-        if info.current_count_change > 0 and self.mode == "lockstep" and not self.done and self.pending is not None:
+        if (info.current_count_change > 0 and self.mode == "lockstep" and self.active and not self.done
+                and self.pending is not None):
             self._rematch = (time.monotonic() + min(REMATCH_GRACE_S, self.resend_s), self.pending)
 
     def _on_watchdog(self) -> None:
         """Lockstep: resend the pending observation to a policy that lost it, and report the pause."""
-        if self.done or self.mode != "lockstep" or self.pending is None:
+        if self.done or self.mode != "lockstep" or self.pending is None or not self.active:
             return
         now = time.monotonic()
         if self._rematch is not None and now >= self._rematch[0]:
@@ -258,7 +332,8 @@ class EnvNode(Node):
         else:
             self._publish_obs(obs)
 
-    def _finish_episode(self, stamp: int, terminated: bool, truncated: bool, aborted: bool) -> None:
+    def _finish_episode(self, stamp: int, terminated: bool, truncated: bool, aborted: bool,
+                        start_next: bool = True) -> None:
         values = {"return": self.ep_return, "length": self.t, "terminated": terminated, "truncated": truncated,
                   "seed": self.ep_seed, "episode": self.episode, "aborted": aborted}
         status = DiagnosticStatus(level=DiagnosticStatus.OK, name=f"vkd/episode/{self.episode}",
@@ -276,7 +351,8 @@ class EnvNode(Node):
             self.pending = None
             self.get_logger().info(f"finished {self.episode} episodes")
             return
-        self._start_episode()
+        if start_next:
+            self._start_episode()
 
     # --------------------------------------------------------------------- callbacks
     def _reject(self, kind: str, detail: str) -> None:
@@ -299,6 +375,9 @@ class EnvNode(Node):
         action = self._validate(msg)  # junk is counted even after the last episode
         if action is None or self.done:
             return
+        if not self.active:  # paused (or not configured): no step
+            self.counts["ignored"] += 1
+            return
         stamp = stamp_to_ns(msg.header.stamp)
         if self.mode == "realtime":
             self.held_action = action
@@ -311,7 +390,7 @@ class EnvNode(Node):
         self._step(action)
 
     def _on_tick(self) -> None:
-        if self.done:
+        if self.done or not self.active:
             return
         now = time.monotonic()
         if now - self._next_tick > self.period:
@@ -322,6 +401,9 @@ class EnvNode(Node):
     def _on_reset(self, _request, response):
         if self.done:
             response.success, response.message = False, "all episodes are done"
+            return response
+        if not self.active:
+            response.success, response.message = False, f"env_node is {self.state}: activate it first"
             return response
         self._finish_episode(self.pending, terminated=False, truncated=False, aborted=True)
         response.success, response.message = True, f"episode {self.episode} started (seed {self.seed + self.episode})"
@@ -342,11 +424,15 @@ class EnvNode(Node):
                   "mean_wait_ms": f"{1000 * self.wait_s / max(self.counts['steps'], 1):.3f}",
                   "wait_p50_ms": f"{np.percentile(waits, 50):.3f}", "wait_p99_ms": f"{np.percentile(waits, 99):.3f}",
                   "longest_pause_s": f"{self.longest_pause_s:.2f}",
-                  **{k: str(v) for k, v in self.counts.items()}, "mode": self.mode, "env": ENV_IDS[self.env_name],
+                  **{k: str(v) for k, v in self.counts.items()}, "state": self.state, "mode": self.mode,
+                  "env": ENV_IDS[self.env_name],
                   "publish": self.publish_mode, "frame_format": self.frame_format or "none", "renderer": self.renderer}
         rejected = self.counts["stale"] + self.counts["out_of_range"] + self.counts["malformed"]
+        message = f"{rejected} rejected actions" if rejected else "ok"
+        if not self.active and not self.done:
+            message = f"{self.state}: paused, no step ({self.counts['ignored']} actions ignored); " + message
         publish_status(self, self.diag_pub, "vkd/env_node", DiagnosticStatus.WARN if rejected else DiagnosticStatus.OK,
-                       f"{rejected} rejected actions" if rejected else "ok", values)
+                       message, values)
 
 
 def main(args: list[str] | None = None) -> int:

@@ -7,7 +7,9 @@ with exit code 0 and no traceback, and runs its own clean-up.
 """
 from __future__ import annotations
 
+import difflib
 import os
+import re
 import signal
 import sys
 import threading
@@ -17,6 +19,7 @@ from typing import Callable
 import rclpy
 from rclpy.duration import Duration
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
 
 # ``rclpy.spin_once(node)`` adds the node to an executor and removes it again on every call, which
 # rebuilds the wait set each time; a lockstep loop calls it twice per step. Each node gets one
@@ -71,7 +74,7 @@ def init_with_stop_flag(args: list[str] | None = None) -> threading.Event:
     """
     from rclpy.signals import SignalHandlerOptions
 
-    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    _init_rcl(lambda: rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO))
     stop = threading.Event()
 
     def request_stop(_signum, _frame) -> None:
@@ -88,11 +91,22 @@ def ignore_stop_signals() -> None:
         signal.signal(sig, signal.SIG_IGN)
 
 
+def status_name(namespace: str, name: str) -> str:
+    """The ``/diagnostics`` status name of ``name`` published by a node in ``namespace``."""
+    namespace = namespace.strip("/")
+    return f"{namespace}/{name}" if namespace else name
+
+
 def publish_status(node, publisher, name: str, level: bytes, message: str, values: dict[str, str]) -> None:
-    """Publish one ``DiagnosticStatus`` (hardware ``vkd``) on ``/diagnostics``, stamped now."""
+    """Publish one ``DiagnosticStatus`` on ``/diagnostics``, stamped now.
+
+    ``/diagnostics`` is one topic for the whole system, so a node in a namespace prefixes the status
+    name with it (``vkd/head_node`` in the root namespace, ``robot1/vkd/head_node`` under ``/robot1``);
+    ``hardware_id`` is the node's fully qualified name."""
     from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 
-    status = DiagnosticStatus(level=level, name=name, message=message, hardware_id="vkd",
+    name = status_name(node.get_namespace(), name)
+    status = DiagnosticStatus(level=level, name=name, message=message, hardware_id=node.get_fully_qualified_name(),
                               values=[KeyValue(key=k, value=v) for k, v in values.items()])
     msg = DiagnosticArray(status=[status])
     msg.header.stamp = node.get_clock().now().to_msg()
@@ -165,6 +179,10 @@ def declare_checked(node, name: str, default, description: str, *, choices=None,
     if given is not None:
         problem = param_problem(name, given.value, default, choices, low, high)
         if problem:
+            origin = parameter_origin(node, name)
+            if origin != "-p":
+                problem += f" (from {origin})"
+                fix = f"set {name} to {constraints or ('an ' if kind == 'integer' else 'a ') + kind} (default {default!r})"
             raise VkdError(problem, fix)
     try:
         value = node.declare_parameter(name, default, descriptor).value
@@ -207,29 +225,43 @@ def try_publish(node, publisher, msg, counts: dict, key: str = "publish_failed")
 
 def run_node(name: str, make: Callable, args: list[str] | None = None, serve: Callable | None = None,
              finish: Callable | None = None) -> int:
-    """A node's ``main``: init with a stop flag, ``make()`` the node (a ``VkdError``, e.g. a bad
-    parameter, prints one line ``<name>: error: ...`` and returns 2), ``serve(node, stop)`` (default:
-    spin until SIGINT/SIGTERM), then ``finish(node, stop)`` (default: ``node.close()`` if it has one),
-    destroy and shut down. Returns ``finish``'s exit code (default 0). SIGINT/SIGTERM only set ``stop``:
-    rclpy's own handlers would shut the context down under a running callback, whose publish then
-    fails with a FATAL line."""
+    """A node's ``main``: check its ``--params-file`` files, init with a stop flag, ``make()`` the node (a
+    ``VkdError``, e.g. a bad parameter or a params file that does not parse, prints one line
+    ``<name>: error: ...`` and returns 2), ``serve(node, stop)`` (default: spin until SIGINT/SIGTERM, or
+    until a managed node is shut down), then ``finish(node, stop)`` (default: ``node.close()`` if it has
+    one), destroy and shut down. Returns ``finish``'s exit code (default 0). SIGINT/SIGTERM only set
+    ``stop``: rclpy's own handlers would shut the context down under a running callback, whose publish
+    then fails with a FATAL line. A managed node (:class:`ManagedNode`) still up when spinning ends goes
+    through its ``shutdown`` transition first."""
     from vkd_env.errors import VkdError
 
-    stop = init_with_stop_flag(args)
     try:
-        node = make()
+        load_params_files(sys.argv if args is None else args)
+        stop = init_with_stop_flag(args)
     except VkdError as error:
         print(f"{name}: error: {one_line(error)}", file=sys.stderr)
+        ignore_stop_signals()
+        return 2
+    node = None
+    try:
+        node = make()
+        check_parameter_names(node)  # for a node that does not check right after declaring (once only)
+    except VkdError as error:
+        print(f"{name}: error: {one_line(error)}", file=sys.stderr)
+        if node is not None:
+            node.destroy_node()
         rclpy.try_shutdown()
         ignore_stop_signals()
         return 2
     code = 0
     try:
         if serve is None:
-            spin_until(node, stop.is_set)
+            spin_until(node, lambda: stop.is_set() or finalized(node))
         else:
             serve(node, stop)
     finally:
+        if isinstance(node, ManagedNode):
+            node.shut_down_if_up()
         if finish is not None:
             code = finish(node, stop)
         elif callable(getattr(node, "close", None)):
@@ -242,8 +274,8 @@ def run_node(name: str, make: Callable, args: list[str] | None = None, serve: Ca
 
 def serve_until_done(node, stop: threading.Event) -> None:
     """For a node with ``done`` and ``linger(stop)``: spin until done or stopped; when done, linger."""
-    spin_until(node, lambda: node.done or stop.is_set())
-    if node.done and not stop.is_set():
+    spin_until(node, lambda: node.done or stop.is_set() or finalized(node))
+    if node.done and not stop.is_set() and not finalized(node):
         node.linger(stop)
 
 
@@ -256,3 +288,294 @@ def linger(node, publishers, stop: threading.Event, spin_s: float, ack_s: float 
     for pub in publishers:
         if not pub.wait_for_all_acked(Duration(seconds=ack_s)):
             node.get_logger().warning(f"leaving with unacknowledged messages on {pub.topic_name} after {ack_s:g} s")
+
+
+# ------------------------------------------------------------------------- params files
+#: The ``--params-file`` files of this process, as :func:`load_params_files` read them: (path, sections),
+#: sections = {node pattern (``head_node``, ``/ns/head_node``, ``/**``): {parameter: line}}.
+PARAMS_FILES: list[tuple[str, dict[str, dict[str, int]]]] = []
+_RCL_PARAMS_ERROR = re.compile(r"params file: '--params-file (?P<file>.*?)'\. Error: (?P<why>.*?)(?:, at /|$)", re.S)
+
+
+def params_file_args(argv: list[str]) -> list[str]:
+    """The files named by ``--params-file FILE`` inside the ``--ros-args`` sections of ``argv``."""
+    files, inside, it = [], False, iter(argv)
+    for arg in it:
+        if arg == "--ros-args":
+            inside = True
+        elif arg == "--":
+            inside = False
+        elif inside and arg == "--params-file":
+            files.append(next(it, ""))
+    return files
+
+
+def read_params_file(path: str) -> dict[str, dict[str, int]]:
+    """The sections of a ROS 2 params file (``<node>: ros__parameters: {name: value}``), each parameter
+    with its line; a file that cannot be read, is not YAML or is not laid out as rcl reads it raises
+    :class:`VkdError` naming the file and the line."""
+    import yaml
+
+    from vkd_env.errors import VkdError
+
+    fix = "a params file is YAML: <node name or /**>:, then ros__parameters:, then name: value lines"
+    try:
+        text = open(path, encoding="utf-8").read()
+    except (OSError, UnicodeDecodeError) as error:
+        raise VkdError(f"params file {path} cannot be read ({getattr(error, 'strerror', None) or error})",
+                       "pass --params-file FILE, an existing YAML file") from None
+    try:
+        root = yaml.compose(text)
+    except yaml.MarkedYAMLError as error:
+        mark = error.problem_mark or error.context_mark
+        where = f" line {mark.line + 1}, column {mark.column + 1}" if mark else ""
+        raise VkdError(f"params file {path}{where}: not valid YAML ({error.problem or error.context})", fix) from None
+    except yaml.YAMLError as error:
+        raise VkdError(f"params file {path}: not valid YAML ({' '.join(str(error).split())})", fix) from None
+    sections: dict[str, dict[str, int]] = {}
+
+    def bad(node, what: str):
+        return VkdError(f"params file {path} line {node.start_mark.line + 1}: {what}", fix)
+
+    def parameters(mapping, prefix: str, into: dict[str, int]) -> None:
+        for key, value in mapping.value:
+            name = prefix + str(key.value)
+            if isinstance(value, yaml.MappingNode):
+                parameters(value, name + ".", into)
+            elif isinstance(value, yaml.SequenceNode) and any(not isinstance(v, yaml.ScalarNode) for v in value.value):
+                raise bad(value, f"parameter {name}: a list holds plain values only")
+            else:
+                into[name] = key.start_mark.line + 1
+
+    def walk(node, keys: list[str]) -> None:
+        if not isinstance(node, yaml.MappingNode):
+            if not keys:
+                raise bad(node, "expected a mapping: <node name or /**>:, then ros__parameters:")
+            above = "/".join(keys[:-1]) or "NODE"
+            raise bad(node, f"{keys[-1]} is outside ros__parameters (write {above}:, then ros__parameters:, "
+                            f"then {keys[-1]}: ...)")
+        for key, value in node.value:
+            if key.value == "ros__parameters":
+                if not keys:
+                    raise bad(key, "ros__parameters needs a node name (or /**) above it")
+                if not isinstance(value, yaml.MappingNode):
+                    raise bad(value, "ros__parameters must hold name: value lines")
+                parameters(value, "", sections.setdefault("/".join(keys), {}))
+            else:
+                walk(value, [*keys, str(key.value)])
+
+    if root is not None:
+        walk(root, [])
+    return sections
+
+
+def load_params_files(argv: list[str]) -> None:
+    """Read every ``--params-file`` of ``argv`` into :data:`PARAMS_FILES` (rcl applies them; this names
+    the file and line of a mistake, and lets :func:`check_parameter_names` say where a name came from)."""
+    PARAMS_FILES.clear()
+    for path in params_file_args(argv):
+        PARAMS_FILES.append((path, read_params_file(path)))
+
+
+def _init_rcl(init: Callable[[], None]) -> None:
+    """``init()`` (``rclpy.init``) with rcl's own complaint about a params file turned into a VkdError:
+    what rcl writes to stderr on the way is held back then, so the node's error is its one line."""
+    import tempfile
+
+    from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+
+    from vkd_env.errors import VkdError
+
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with tempfile.TemporaryFile() as held:
+        os.dup2(held.fileno(), 2)
+        failure = None
+        try:
+            init()
+        except _rclpy.RCLError as error:
+            failure = error
+        finally:
+            sys.stderr.flush()
+            os.dup2(saved, 2)
+            os.close(saved)
+        held.seek(0)
+        written = held.read()
+    match = _RCL_PARAMS_ERROR.search(str(failure)) if failure is not None else None
+    if match is None:
+        os.write(2, written)
+        if failure is not None:
+            raise failure
+        return
+    raise VkdError(f"params file {match['file']}: {' '.join(match['why'].split())} (rcl could not read it)",
+                   "a params file is YAML: <node name or /**>:, then ros__parameters:, then name: value lines")
+
+
+def _wildcard(pattern: str) -> bool:
+    return "*" in pattern
+
+
+def _matches(pattern: str, fqn: str) -> bool:
+    """Whether a params-file section ``pattern`` names node ``fqn`` (rcl's wildcards: ``**`` any number
+    of name tokens, ``*`` within one)."""
+    from fnmatch import fnmatchcase
+
+    def match(pat: list[str], name: list[str]) -> bool:
+        if not pat:
+            return not name
+        if pat[0] == "**":
+            return any(match(pat[1:], name[k:]) for k in range(len(name) + 1))
+        return bool(name) and fnmatchcase(name[0], pat[0]) and match(pat[1:], name[1:])
+
+    return match(pattern.strip("/").split("/"), fqn.strip("/").split("/"))
+
+
+def parameter_origin(node, name: str) -> str:
+    """Where parameter ``name`` of ``node`` was given: ``params file F line N`` (this node's own
+    section first), or ``-p`` when no params file of this node sets it."""
+    fqn = node.get_fully_qualified_name()
+    found = [(_wildcard(key), path, params[name]) for path, sections in PARAMS_FILES
+             for key, params in sections.items() if name in params and _matches(key, fqn)]
+    if not found:
+        return "-p"
+    wild, path, line = sorted(found)[0]
+    return f"params file {path} line {line}"
+
+
+def check_parameter_names(node) -> None:
+    """Refuse (:class:`VkdError`) a parameter given to ``node`` (``-p`` or its own section of a params
+    file) that it does not declare, naming it and where it came from; one that only a wildcard section
+    (``/**``) sets, as a file shared by several nodes does, is a warning. Call after every declaration."""
+    from vkd_env.errors import VkdError
+
+    if getattr(node, "_vkd_names_checked", False):
+        return
+    node._vkd_names_checked = True
+    fqn = node.get_fully_qualified_name()
+    for path, sections in PARAMS_FILES:
+        if sections and not any(_matches(key, fqn) for key in sections):
+            node.get_logger().warning(f"params file {path} sets nothing for {fqn}: its sections are "
+                                      f"{', '.join(sections)} (a section is the node's name, or /** for every node)")
+    declared = set(node._parameters)
+    unknown = sorted(set(node._parameter_overrides) - declared)
+    if not unknown:
+        return
+    refused, warned = [], []
+    for name in unknown:
+        sections = [(key, path, params[name]) for path, sections in PARAMS_FILES
+                    for key, params in sections.items() if name in params and _matches(key, fqn)]
+        own = [s for s in sections if not _wildcard(s[0])]
+        if sections and not own:
+            warned.append(f"{name} ({sections[0][1]} line {sections[0][2]}, section {sections[0][0]})")
+        else:
+            where = f"params file {own[0][1]} line {own[0][2]}" if own else "-p"
+            close = difflib.get_close_matches(name, sorted(declared), n=1)
+            refused.append(f"{name} ({where}{f'; did you mean {close[0]}?' if close else ''})")
+    ours = ", ".join(sorted(declared - {"use_sim_time", "start_type_description_service"}))
+    if warned:
+        node.get_logger().warning(f"ignored: {', '.join(warned)}: {node.get_name()} has no such parameter "
+                                  f"(a wildcard section of a params file sets it; {node.get_name()}'s are {ours})")
+    if refused:
+        raise VkdError(f"unknown parameter{'s' if len(refused) > 1 else ''} {', '.join(refused)}: "
+                       f"{node.get_name()} has no such parameter", f"its parameters are {ours} (docs/topics.md)")
+
+
+# ------------------------------------------------------------------------- managed (lifecycle) nodes
+def finalized(node) -> bool:
+    """Whether ``node`` is a managed node that went through its ``shutdown`` transition."""
+    return isinstance(node, ManagedNode) and node.state == "finalized"
+
+
+class ManagedNode(LifecycleNode):
+    """A vkd node with the ROS 2 lifecycle (rclpy's ``LifecycleNode``: ``~/get_state``,
+    ``~/change_state``, ``~/get_available_transitions``, ``~/transition_event``).
+
+    On top of rclpy: a transition not allowed from the current state is refused with a warning naming
+    the state and the transitions it allows (rclpy would raise inside the service callback, which
+    kills the node); every transition is logged; :meth:`begin` walks configure -> activate when the
+    ``autostart`` parameter is true; a transition callback that raises is logged and fails the
+    transition instead of being swallowed.
+    """
+
+    def __init__(self, node_name: str, **kwargs) -> None:
+        super().__init__(node_name, **kwargs)
+        self.autostart_pending = False  # autostart asked for and no one has driven the lifecycle since
+        self.last_refusal = ""
+        service = self._service_change_state
+        self._rclpy_change_state = service.callback
+        service.callback = self._on_change_state
+
+    @property
+    def state(self) -> str:
+        """The current lifecycle state's label (``unconfigured``, ``inactive``, ``active``, ``finalized``...)."""
+        return self._state_machine.current_state[1]
+
+    def allowed(self) -> dict[str, int]:
+        """The transitions allowed from the current state, by label."""
+        return {label: tid for tid, label, *_ in self._state_machine.available_transitions}
+
+    def _on_change_state(self, request, response):
+        allowed = self.allowed()
+        label = request.transition.label or next((k for k, v in allowed.items() if v == request.transition.id), "")
+        if label not in allowed:
+            asked = request.transition.label or f"id {request.transition.id}"
+            self.last_refusal = (f"transition {asked} refused: not allowed from state {self.state} "
+                                 f"(allowed: {', '.join(allowed) or 'none'})")
+            self.get_logger().warning(self.last_refusal)
+            response.success = False
+            return response
+        self.autostart_pending = False  # someone drives the lifecycle: parameter sets no longer walk it up
+        return self._rclpy_change_state(request, response)
+
+    def transition(self, label: str) -> bool:
+        """Trigger transition ``label`` from here (logged); True if it succeeded."""
+        trigger = {"configure": self.trigger_configure, "activate": self.trigger_activate,
+                   "deactivate": self.trigger_deactivate, "cleanup": self.trigger_cleanup,
+                   "shutdown": self.trigger_shutdown}[label]
+        return trigger() == TransitionCallbackReturn.SUCCESS
+
+    def begin(self, autostart: bool) -> None:
+        """With ``autostart``: configure, then activate if that worked (a failed configure stays
+        ``unconfigured`` with its reason, and :attr:`autostart_pending` lets the node try again)."""
+        self.autostart_pending = bool(autostart)
+        if not autostart:
+            self.get_logger().info("autostart is false: unconfigured until configured and activated "
+                                   f"({self.get_fully_qualified_name()}/change_state)")
+            return
+        self.walk_up()
+
+    def walk_up(self) -> bool:
+        """configure (if unconfigured) -> activate (if inactive); True once active."""
+        if self.state == "unconfigured" and not self.transition("configure"):
+            return False
+        if self.state == "inactive" and not self.transition("activate"):
+            return False
+        self.autostart_pending = False
+        return self.state == "active"
+
+    def shut_down_if_up(self) -> None:
+        """The ``shutdown`` transition unless already finalized (the process is stopping)."""
+        if self.state != "finalized" and self.context.ok():
+            try:
+                self.trigger_shutdown()
+            except Exception as error:  # noqa: BLE001 - stopping anyway; say why the transition failed
+                self.get_logger().warning(f"shutdown transition failed: {one_line(error)}")
+
+    #: The state each transition leads to when its callback succeeds.
+    GOALS = {"configure": "inactive", "activate": "active", "deactivate": "inactive", "cleanup": "unconfigured",
+             "shutdown": "finalized", "error processing": "unconfigured"}
+
+    def guarded(self, label: str, previous, work: Callable[[], str | None]):
+        """Run transition ``label``'s ``work`` (returns None on success or the reason it failed) from state
+        ``previous`` (what rclpy hands a transition callback) and log the outcome; an exception is logged
+        and fails the transition."""
+        before = getattr(previous, "label", str(previous))
+        try:
+            reason = work()
+        except Exception as error:  # noqa: BLE001 - rclpy would swallow it silently
+            reason = f"{type(error).__name__}: {' '.join(str(error).split())[:300]}"
+        if reason:
+            self.get_logger().error(f"{label} failed, staying {before}: {reason.removeprefix(before + ': ')}")
+            return TransitionCallbackReturn.FAILURE
+        self.get_logger().info(f"lifecycle: {label}: {before} -> {self.GOALS[label]}")
+        return TransitionCallbackReturn.SUCCESS

@@ -11,11 +11,16 @@ from builtin_interfaces.msg import Time
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import Image
 
-OBS_TOPIC, ACTION_TOPIC, EPISODE_TOPIC, RESET_SERVICE = "/vkd/observation", "/vkd/action", "/vkd/episode", "/vkd/reset"
-TRANSITION_TOPIC = "/vkd/transition"
+# Relative names (ROS convention): they resolve in the node's namespace, so ``-r __ns:=/robot1`` moves
+# a node's whole contract to ``/robot1/vkd/...`` and ``-r vkd/action:=other`` remaps one topic. In the
+# root namespace they are ``/vkd/observation`` and so on. ``/diagnostics`` stays absolute, as the
+# diagnostics aggregator expects. Bags store the root names (``vkd_train.bags.schema``) whatever
+# namespace the recorder ran in.
+OBS_TOPIC, ACTION_TOPIC, EPISODE_TOPIC, RESET_SERVICE = "vkd/observation", "vkd/action", "vkd/episode", "vkd/reset"
+TRANSITION_TOPIC = "vkd/transition"
 # single camera-like frames (env_node publish:=frames, camera_node); their compressed form on IMAGE_TOPIC + "/compressed".
 # Same QoS as observations (OBS_QOS / OBS_SUB_QOS): a late head still gets the frame it must answer.
-IMAGE_TOPIC = "/vkd/image"
+IMAGE_TOPIC = "vkd/image"
 COMPRESSED_SUFFIX = "/compressed"
 TRANSITION_FIELDS = ["reward", "terminated", "truncated", "episode", "t"]
 OBS_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST,

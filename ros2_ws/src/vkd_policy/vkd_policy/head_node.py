@@ -2,8 +2,8 @@
 
 ``ros2 run vkd_policy head_node --ros-args -p head:=angle``
 
-* ``input:=stacked`` (default): subscribes ``/vkd/observation`` (``sensor_msgs/Image``, 8UC4 84x84,
-  see env_node) and publishes for each valid one a ``sensor_msgs/Joy`` on ``/vkd/action``:
+* ``input:=stacked`` (default): subscribes ``vkd/observation`` (``sensor_msgs/Image``, 8UC4 84x84,
+  see env_node) and publishes for each valid one a ``sensor_msgs/Joy`` on ``vkd/action``:
   ``header.stamp`` = the observation's stamp, ``header.frame_id`` = the head serving, ``axes`` = the
   logits, ``buttons`` = [argmax];
 * ``input:=frames``: subscribes single camera frames on ``image_topic`` (``sensor_msgs/Image``: mono8,
@@ -19,26 +19,41 @@
   again from the same stack, never pushed twice; the same stamp with other bytes is a new frame
   (counted as ``repeated_stamps``, warned: the stream does not set ``header.stamp``);
 * parameters: ``head`` (teacher|d512|d16|d8|angle|amplitude), ``env`` (cartpole|acrobot),
-  ``teacher_checkpoint`` and ``head_checkpoint`` (empty: the shipped ``models/teachers/<env>_seed0.pt``
-  and ``models/heads/<env>_seed0_<head>.pt``), ``backend`` (fused|default.qubit|lightning.qubit),
-  ``device`` (cpu|cuda), ``threads`` (torch CPU threads, default 1: the env runs beside it), ``input``
-  (stacked|frames), ``image_topic`` (default ``/vkd/image``), ``stack_timeout_s`` (default 1.0);
-* changing ``head`` (or a checkpoint, backend, device) at runtime loads the new policy inside the
-  parameter callback, which the single-threaded executor never runs in the middle of a frame: the
-  swap happens between two frames, no action dropped or doubled. A value that is invalid or whose
-  checkpoint does not load is refused with the reason and the old head keeps serving;
+  ``teacher_checkpoint`` (empty: the shipped ``models/teachers/<env>_seed0.pt``), ``head_checkpoint``
+  (one file, used whatever ``head`` is; empty: the one for ``head`` in ``heads_dir``), ``heads_dir``
+  (one checkpoint per head, ``<heads_dir>/<env>_seed0_<head>.pt`` or ``<heads_dir>/<head>/best.pt``;
+  empty: the shipped ``models/heads``), ``backend`` (fused|default.qubit|lightning.qubit), ``device``
+  (cpu|cuda), ``threads`` (torch CPU threads, default 1: the env runs beside it), ``input``
+  (stacked|frames), ``image_topic`` (default ``vkd/image``), ``stack_timeout_s`` (default 1.0),
+  ``autostart`` (default true);
+* a managed (lifecycle) node: ``configure`` loads and checks the checkpoints (a failure stays
+  ``unconfigured``, the reason logged and on ``/diagnostics``), ``activate`` starts answering,
+  ``deactivate`` stops (frames still counted, as ``ignored``; the policy stays loaded), ``cleanup``
+  frees the policy, ``shutdown`` ends the process (exit 0). ``autostart:=true`` walks configure ->
+  activate at start, and while that first configure has failed a parameter set that loads is
+  configured and activated at once; ``autostart:=false`` stays ``unconfigured`` until told. A
+  transition the state does not allow is refused and logged with the transitions it allows;
+* changing ``head`` (or a checkpoint, ``heads_dir``, backend, device) at runtime, active or inactive,
+  loads the new policy inside the parameter callback, which the single-threaded executor never runs in
+  the middle of a frame: the swap happens between two frames, no action dropped or doubled. A value
+  that is invalid or whose checkpoint does not load is refused with the reason and the old head keeps
+  serving. With ``head_checkpoint`` empty, switching heads is one ``ros2 param set /head_node head d8``
+  (the shipped heads, or ``heads_dir``); with it set, ``head`` alone is refused unless that file holds
+  the new head, and the reason says how to switch (docs/heads.md);
 * a malformed observation (wrong encoding, size or data length) or frame (also: a step shorter than
   a row, corrupt or oversized PNG/JPEG bytes) is counted by kind, logged once per kind, and gets no
   action; the node never dies on input;
 * ``/diagnostics`` (1 Hz): per-frame latency p50/p99 (receive -> publish), frames, actions,
-  malformed counts, stack restarts by reason (frames input), and what is missing while unconfigured;
+  ignored frames (not active), malformed counts, stack restarts by reason (frames input), the lifecycle
+  ``state``, and what is missing while unconfigured;
 * SIGINT/SIGTERM only set a stop flag (``init_with_stop_flag``): the executor finishes the callback
   it is in, the context is shut down only after spinning ends, so a stop never lands on a publish
   with an invalid context; exit code 0, no traceback.
 
-Until its checkpoints exist the node starts *unconfigured*: it logs which checkpoint is missing and
-how to make it, reports the same on ``/diagnostics``, publishes nothing, keeps its parameters
-queryable, and never crashes.
+Until its checkpoints exist the node stays *unconfigured* (its autostart configure failed): it logs
+which checkpoint is missing and how to make it, reports the same on ``/diagnostics``, publishes
+nothing, keeps its parameters queryable, and never crashes; setting a checkpoint that loads makes it
+serve. ``docs/operating.md`` shows the lifecycle and params files at work.
 """
 from __future__ import annotations
 
@@ -53,7 +68,6 @@ import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.exceptions import NameValidationException
-from rclpy.node import Node
 from sensor_msgs.msg import CompressedImage, Image, Joy
 from std_srvs.srv import Trigger
 
@@ -61,7 +75,8 @@ from vkd_env.contract import FrameStack, ObservationContract
 from vkd_env.envs import ENV_IDS
 from vkd_env.errors import VkdError
 from vkd_env.images import KINDS, compressed_to_array, image_to_array
-from vkd_env.spin import declare_checked, one_line, param_problem, publish_status, run_node, try_publish
+from vkd_env.spin import (ManagedNode, check_parameter_names, declare_checked, one_line, param_problem, publish_status,
+                          run_node, try_publish)
 from vkd_env.topics import (ACTION_QOS, ACTION_TOPIC, COMPRESSED_SUFFIX, IMAGE_TOPIC, OBS_SUB_QOS, OBS_TOPIC,
                             image_to_observation, stamp_to_ns)
 from vkd_policy import paths
@@ -73,17 +88,20 @@ INPUTS = ("stacked", "frames")
 TRANSPORTS = ("any", "raw", "compressed")
 CHOICES = {"head": HEADS, "backend": BACKENDS, "device": DEVICES, "env": paths.ENV_NAMES, "input": INPUTS,
            "image_transport": TRANSPORTS}
-RELOAD = ("head", "env", "teacher_checkpoint", "head_checkpoint", "backend", "device")
+RELOAD = ("head", "env", "teacher_checkpoint", "head_checkpoint", "heads_dir", "backend", "device")
 # (name, default, description, limits, read_only)
 PARAMETERS = (
     ("head", "angle", "which head serves actions", dict(choices=HEADS), False),
     ("env", "cartpole", "environment the checkpoints belong to", dict(choices=paths.ENV_NAMES), False),
     ("teacher_checkpoint", "", "teacher checkpoint (frozen encoder); empty: the shipped one", {}, False),
-    ("head_checkpoint", "", "distilled head checkpoint; empty: the shipped one for `head`", {}, False),
+    ("head_checkpoint", "", "distilled head checkpoint, used whatever `head` is; empty: the one for `head` in "
+     "heads_dir", {}, False),
+    ("heads_dir", "", "one checkpoint per head: <heads_dir>/<env>_seed0_<head>.pt or <heads_dir>/<head>/best.pt, so "
+     "setting `head` alone switches heads; empty: the shipped models/heads", {}, False),
     ("backend", "fused", "VQC simulator", dict(choices=BACKENDS), False),
     ("device", "cpu", "torch device", dict(choices=DEVICES), False),
     ("threads", 1, "torch CPU threads (the env runs beside it)", dict(low=1, high=256), True),
-    ("input", "stacked", "stacked: 8UC4 observations on /vkd/observation; frames: single camera frames on image_topic",
+    ("input", "stacked", "stacked: 8UC4 observations on vkd/observation; frames: single camera frames on image_topic",
      dict(choices=INPUTS), True),
     ("image_topic", IMAGE_TOPIC, "frames input: the sensor_msgs/Image topic (its CompressedImage form on "
      f"<image_topic>{COMPRESSED_SUFFIX})", {}, True),
@@ -92,6 +110,8 @@ PARAMETERS = (
      dict(choices=TRANSPORTS), True),
     ("stack_timeout_s", 1.0, "frames input: frames whose header stamps are further apart restart the stack",
      dict(low=0.001, high=3600.0), False),
+    ("autostart", True, "walk the lifecycle configure -> activate at start (false: stay unconfigured until "
+     "configured and activated through head_node/change_state)", {}, True),
 )
 SPECS = {name: (default, limits) for name, default, _, limits, _ in PARAMETERS}
 
@@ -100,18 +120,36 @@ class Unconfigured(Exception):
     """A checkpoint the configuration needs is missing: the message says which and how to get it."""
 
 
+def head_checkpoint_candidates(cfg: dict) -> list[Path]:
+    """Where the head checkpoint for ``cfg`` is looked for, first match wins (empty for the teacher):
+    ``head_checkpoint`` if set, else ``<heads_dir>/<env>_seed0_<head>.pt`` then ``<heads_dir>/<head>/best.pt``
+    (what ``vkd distill --out <heads_dir>/<head>`` writes), else the shipped ``models/heads/<env>_seed0_<head>.pt``."""
+    env, head = cfg["env"], cfg["head"]
+    if head == "teacher":
+        return []
+    if cfg["head_checkpoint"]:
+        return [Path(cfg["head_checkpoint"])]
+    if cfg.get("heads_dir"):
+        folder = Path(cfg["heads_dir"]).expanduser()
+        return [folder / f"{env}_seed0_{head}.pt", folder / head / "best.pt"]
+    return [paths.default_head_path(env, head)]
+
+
 def build_policy(cfg: dict):
     """Load the policy ``cfg`` asks for, or raise Unconfigured / VkdError naming the problem."""
     env, head = cfg["env"], cfg["head"]
     teacher = Path(cfg["teacher_checkpoint"] or paths.default_teacher_path(env))
-    head_path = None if head == "teacher" else Path(cfg["head_checkpoint"] or paths.default_head_path(env, head))
-    missing = [f"{kind} checkpoint {p}" for kind, p in (("teacher", teacher), ("head", head_path)) if p and not p.is_file()]
+    candidates = head_checkpoint_candidates(cfg)
+    head_path = next((p for p in candidates if p.is_file()), None)
+    missing = [] if teacher.is_file() else [f"teacher checkpoint {teacher}"]
+    if candidates and head_path is None:
+        missing.append(f"head checkpoint {' (or '.join(map(str, candidates))}{')' * (len(candidates) - 1)}")
     if missing:
         raise Unconfigured(
             f"unconfigured: missing {' and '.join(missing)}. Make a teacher with "
             f"`vkd teacher --env {env} --seed 0 --route staged --out {teacher}` and a head with "
             f"`vkd distill --bag BAG --head {head} --out DIR` (then copy DIR/best.pt there), "
-            "or set teacher_checkpoint/head_checkpoint.")
+            "or set teacher_checkpoint/head_checkpoint/heads_dir.")
     if cfg["device"] == "cuda":
         import torch
 
@@ -222,18 +260,24 @@ class FrameStream:
         return self.current
 
 
-class HeadNode(Node):
-    """Subscribes to observations (or frames it stacks), publishes one stamped action (and logits) for each."""
+class HeadNode(ManagedNode):
+    """Subscribes to observations (or frames it stacks), publishes one stamped action (and logits) for each
+    while ``active``; a managed (lifecycle) node, see the module doc."""
 
     def __init__(self) -> None:
         super().__init__("head_node")
         for name, default, description, limits, read_only in PARAMETERS:  # a bad value: VkdError naming it
             declare_checked(self, name, default, description, read_only=read_only, **limits)
+        check_parameter_names(self)
         self.input = str(self.get_parameter("input").value)
         self.stack_timeout_s = float(self.get_parameter("stack_timeout_s").value)
         self.policy = None
+        self.active = False  # answering: the lifecycle state is active (and a policy is loaded)
         self.problem = ""
-        self.counts = {"frames": 0, "actions": 0, "malformed": 0, "swaps": 0, "nonfinite_logits": 0, "publish_failed": 0}
+        self._staged: tuple[dict, object] | None = None  # (cfg, policy) a parameter set loaded for configure
+        self._ignoring_since: int | None = None  # the ignored count when this stretch of not answering began
+        self.counts = {"frames": 0, "actions": 0, "ignored": 0, "malformed": 0, "swaps": 0, "nonfinite_logits": 0,
+                       "publish_failed": 0}
         self.malformed_kinds: dict[str, int] = {}
         self.restarts = dict.fromkeys(RESTART_REASONS, 0)
         self.stream: FrameStream | None = None  # frames input: made for the serving policy's contract
@@ -251,9 +295,63 @@ class HeadNode(Node):
         import torch  # after every parameter check: a refused value exits at once
 
         torch.set_num_threads(max(1, int(self.get_parameter("threads").value)))
-        self._configure(self._config())
         self.add_on_set_parameters_callback(self._on_set_parameters)
+        self.add_post_set_parameters_callback(self._after_set_parameters)
         self.create_timer(1.0, self._publish_diagnostics)
+        self.begin(bool(self.get_parameter("autostart").value))
+
+    # ------------------------------------------------------------------ lifecycle
+    def on_configure(self, state) -> object:
+        return self.guarded("configure", state, self._load)
+
+    def on_activate(self, state) -> object:
+        def activate():
+            self.active, self._ignoring_since = True, None
+            cfg = self._config()
+            self.get_logger().info(f"serving head {cfg['head']} ({cfg['env']}, backend {cfg['backend']}, {cfg['device']})")
+        return self.guarded("activate", state, activate)
+
+    def on_deactivate(self, state) -> object:
+        def deactivate():
+            self.active = False
+            self.get_logger().info("inactive: the policy stays loaded, frames are not answered (counted as ignored)")
+        return self.guarded("deactivate", state, deactivate)
+
+    def on_cleanup(self, state) -> object:
+        return self.guarded("cleanup", state, self._free)
+
+    def on_shutdown(self, state) -> object:
+        return self.guarded("shutdown", state, self._free)
+
+    def on_error(self, state) -> object:
+        return self.guarded("error processing", state, self._free)
+
+    def _load(self) -> str | None:
+        """configure: load and check the checkpoints the parameters name; the reason if that fails."""
+        cfg = self._config()
+        staged, self._staged = self._staged, None
+        try:
+            policy = staged[1] if staged is not None and staged[0] == cfg else build_policy(cfg)
+        except Exception as error:  # noqa: BLE001 - any checkpoint failure leaves the node unconfigured, never dead
+            self.policy, self.problem = None, _reason(error)
+            return self.problem
+        self.policy, self.problem, self.stream = policy, "", None
+        self.get_logger().info(f"configured head {cfg['head']} ({cfg['env']}, backend {cfg['backend']}, {cfg['device']})")
+        return None
+
+    def _free(self) -> None:
+        self.active, self.policy, self.stream, self._staged, self.problem = False, None, None, None, ""
+        self.get_logger().info("policy freed")
+
+    def _serving(self) -> bool:
+        """Whether a frame is answered; if not, it is counted as ignored (logged once per stretch)."""
+        if self.active:
+            return True
+        self.counts["ignored"] += 1
+        if self._ignoring_since is None:
+            self._ignoring_since = self.counts["ignored"]
+            self.get_logger().info(f"not answering: head_node is {self.state} (frames counted as ignored on /diagnostics)")
+        return False
 
     def _subscribe_frames(self, topic: str, transport: str) -> None:
         """Subscribe raw and/or compressed frames on ``topic`` and serve ``~/reset_stack``; VkdError for a bad name."""
@@ -272,17 +370,11 @@ class HeadNode(Node):
         cfg.update(override)
         return cfg
 
-    def _configure(self, cfg: dict) -> None:
-        try:
-            self.policy = build_policy(cfg)
-            self.problem = ""
-            self.get_logger().info(f"serving head {cfg['head']} ({cfg['env']}, backend {cfg['backend']}, {cfg['device']})")
-        except Exception as error:  # noqa: BLE001 - any checkpoint failure leaves the node unconfigured, never dead
-            self.policy, self.problem = None, _reason(error)
-            self.get_logger().error(f"unconfigured: {self.problem}" if not self.problem.startswith("unconfigured")
-                                    else self.problem)
-
     def _on_set_parameters(self, params) -> SetParametersResult:
+        """Active or inactive: a head swap, loaded before anything changes (refused with the reason, the old
+        head kept, if it does not load). Unconfigured: configuration that ``configure`` will load, except
+        while autostart still waits for a loadable configuration (its first configure failed): then the set
+        is loaded and checked now and the node walks configure -> activate right after it."""
         changes = {}
         for p in params:
             if p.name in SPECS:
@@ -293,21 +385,44 @@ class HeadNode(Node):
             if p.name in RELOAD:
                 changes[p.name] = p.value
         timeout = next((float(p.value) for p in params if p.name == "stack_timeout_s"), None)
-        if not changes:
+        state = self.state
+        if not changes or (state == "unconfigured" and not self.autostart_pending):
             self._set_stack_timeout(timeout)
             return SetParametersResult(successful=True)
+        if state not in ("unconfigured", "inactive", "active"):
+            return SetParametersResult(successful=False, reason=f"head_node is {state}")
         cfg = self._config(**changes)
         try:
             policy = build_policy(cfg)  # loaded before anything changes: a failure leaves the old head serving
         except Exception as error:  # noqa: BLE001 - a checkpoint that does not load is a refused value
-            reason = _reason(error)
+            reason = _reason(error) + self._switch_hint(changes)
+            if state != "unconfigured":  # the node keeps serving: "unconfigured" would say otherwise
+                reason = reason.removeprefix("unconfigured: ")
             self.get_logger().warning(f"refused {changes}: {reason}")
             return SetParametersResult(successful=False, reason=reason)
-        self.policy, self.problem = policy, ""
         self._set_stack_timeout(timeout)
+        if state == "unconfigured":  # autostart: configure takes it once the set is applied
+            self._staged = (cfg, policy)
+            return SetParametersResult(successful=True)
+        self.policy, self.problem = policy, ""
         self.counts["swaps"] += 1
-        self.get_logger().info(f"now serving head {cfg['head']} (backend {cfg['backend']}, {cfg['device']})")
+        self.get_logger().info(f"now serving head {cfg['head']} (backend {cfg['backend']}, {cfg['device']})"
+                               + ("" if state == "active" else f"; {state}: answers once active"))
         return SetParametersResult(successful=True)
+
+    def _after_set_parameters(self, _params) -> None:
+        if self._staged is not None and self.state == "unconfigured" and self.autostart_pending:
+            self.walk_up()
+
+    def _switch_hint(self, changes: dict) -> str:
+        """For ``head`` set alone while ``head_checkpoint`` names one file: how switching is one command."""
+        pinned = self.get_parameter("head_checkpoint").value
+        if "head" not in changes or "head_checkpoint" in changes or not pinned:
+            return ""
+        return (f"; head_checkpoint={pinned} is used whatever head is set: to switch heads with one `ros2 param "
+                "set /head_node head NAME`, clear it (`ros2 param set /head_node head_checkpoint ''`) and keep one "
+                "checkpoint per head in heads_dir (<heads_dir>/<env>_seed0_<head>.pt or <heads_dir>/<head>/best.pt; "
+                "empty: the shipped models/heads), see docs/heads.md")
 
     def _set_stack_timeout(self, seconds: float | None) -> None:
         if seconds is not None:
@@ -331,7 +446,7 @@ class HeadNode(Node):
             kind = text.split(" ", 1)[0] if text.split(" ", 1)[0] in ("encoding", "size", "data") else "other"
             self._malformed(kind if kind != "data" else "data_length", text)
             return
-        if self.policy is None:
+        if not self._serving():
             return
         self._answer(obs, msg.header.stamp, start)
 
@@ -366,7 +481,7 @@ class HeadNode(Node):
             self._malformed("compressed" if isinstance(msg, CompressedImage) else "other",
                             f"{type(error).__name__}: {' '.join(str(error).split())[:200]}", "frame")
             return
-        if self.policy is None:
+        if not self._serving():
             return
         stream = self._stream()
         stamp = stamp_to_ns(msg.header.stamp)
@@ -428,7 +543,9 @@ class HeadNode(Node):
         self.latency_ms.append(1000 * (time.perf_counter() - start))
 
     def _publish_diagnostics(self) -> None:
-        values = {"head": str(self.get_parameter("head").value), "backend": str(self.get_parameter("backend").value),
+        state = self.state
+        values = {"state": state, "head": str(self.get_parameter("head").value),
+                  "backend": str(self.get_parameter("backend").value),
                   **{k: str(v) for k, v in self.counts.items()},
                   **{f"malformed_{k}": str(v) for k, v in self.malformed_kinds.items()}}
         if self.input == "frames":
@@ -441,6 +558,11 @@ class HeadNode(Node):
             level = DiagnosticStatus.WARN
             message = (f"serving; {self.counts['nonfinite_logits']} frames with non-finite logits and "
                        f"{self.counts['publish_failed']} failed publishes got no action")
+        if state != "active":
+            level, message = DiagnosticStatus.OK, (
+                f"inactive: head {values['head']} loaded, not answering ({self.counts['ignored']} frames ignored); "
+                "activate to serve" if state == "inactive" else
+                f"{state}: not answering ({self.counts['ignored']} frames ignored); configure and activate to serve")
         if self.problem:
             level, message = DiagnosticStatus.ERROR, self.problem
         publish_status(self, self._diag_pub, "vkd/head_node", level, message, values)

@@ -12,6 +12,8 @@ topic                    type                                content
 ``/vkd/action``          ``sensor_msgs/msg/Joy``             teacher logits z^T (``axes``), a^T (``buttons[0]``)
 ``/vkd/transition``      ``sensor_msgs/msg/JointState``      names reward, terminated, truncated, episode, t
 ``/vkd/episode``         ``diagnostic_msgs/msg/DiagnosticArray``  one per finished episode (return, length, seed...)
+``/vkd/frame``           ``sensor_msgs/msg/Image``           the step's newest frame (mono8 84x84: the observation's last
+                                                             channel), for viewers (Foxglove, rviz); absent in older bags
 =======================  ==================================  =========================================
 
 Standard message types only. Provenance (teacher sha256, env id, renderer, seeds, versions, git
@@ -26,12 +28,16 @@ import numpy as np
 
 OBS, FEATURES, ACTION, TRANSITION, EPISODE = ("/vkd/observation", "/vkd/features", "/vkd/action",
                                               "/vkd/transition", "/vkd/episode")
+# The newest frame of each step's observation as a mono8 Image, so image viewers show the bag. A
+# display topic: no reader of KD arrays needs it, and bags recorded before it was added lack it.
+FRAME = "/vkd/frame"
 TYPES = {
     OBS: "sensor_msgs/msg/Image",
     FEATURES: "std_msgs/msg/Float32MultiArray",
     ACTION: "sensor_msgs/msg/Joy",
     TRANSITION: "sensor_msgs/msg/JointState",
     EPISODE: "diagnostic_msgs/msg/DiagnosticArray",
+    FRAME: "sensor_msgs/msg/Image",
 }
 STEP_TOPICS = (OBS, FEATURES, ACTION, TRANSITION)
 TRANSITION_FIELDS = ["reward", "terminated", "truncated", "episode", "t"]
@@ -87,6 +93,18 @@ def encode_transition(stamp_ns: int, values: list[float]) -> bytes:
                                                  position=np.asarray(values, dtype=np.float64),
                                                  velocity=np.zeros(0), effort=np.zeros(0))
     return bytes(ts.serialize_cdr(msg, TYPES[TRANSITION]))
+
+
+def encode_frame(stamp_ns: int, frame: np.ndarray, frame_id: str = "") -> bytes:
+    """One 84x84 grey frame (uint8 [H, W]) as a ``mono8`` ``sensor_msgs/Image`` (the ``/vkd/frame`` topic)."""
+    frame = np.ascontiguousarray(frame, dtype=np.uint8)
+    if frame.ndim != 2:
+        raise ValueError(f"a frame is uint8 [H, W], got shape {frame.shape}")
+    ts = typestore()
+    msg = ts.types["sensor_msgs/msg/Image"](header=_header(ts, stamp_ns, frame_id), height=frame.shape[0],
+                                            width=frame.shape[1], encoding="mono8", is_bigendian=0,
+                                            step=frame.shape[1], data=frame.reshape(-1))
+    return bytes(ts.serialize_cdr(msg, TYPES[FRAME]))
 
 
 def decode(data: bytes, topic: str):

@@ -78,13 +78,14 @@ def play(args: argparse.Namespace) -> int:
     import signal
     import subprocess
 
-    from vkd_train.launch.processes import ros2_command
+    from vkd_train.launch.processes import check_namespace, namespace_args, ros2_command
 
     if not (Path(args.path) / "metadata.yaml").is_file():
         raise VkdError(f"{args.path} is not a bag directory", "pass a bag written by vkd record")
     if not (math.isfinite(args.rate) and 0.1 <= args.rate <= 100_000):
         raise VkdError(f"--rate {args.rate:g} is not a rate in [0.1, 100000] Hz", "pass e.g. --rate 50")
-    cmd = [ros2_command(), "run", "vkd_train", "player", "--ros-args", "-p", f"bag:={args.path}",
+    ns = namespace_args(check_namespace(getattr(args, "namespace", "/")))
+    cmd = [ros2_command(), "run", "vkd_train", "player", "--ros-args", *ns, "-p", f"bag:={args.path}",
            "-p", f"mode:={args.mode}", "-p", f"rate_hz:={float(args.rate)}"]
     child = subprocess.Popen(cmd, env=dict(os.environ))
 

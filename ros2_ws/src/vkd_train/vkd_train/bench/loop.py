@@ -27,6 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
+from vkd_train.launch.processes import check_namespace
+
 HEADS = ("teacher", "d512", "d16", "d8", "angle", "amplitude")
 TARGET_STEPS, TARGET_P99 = 400.0, 5.0
 # input -> (env_node parameters, head_node parameters)
@@ -88,11 +90,12 @@ def _rss_mb(proc) -> float:
 
 
 def over_ros(env: str, head: str, teacher: Path, ckpt: Path | None, steps: int, seed: int,
-             input: str = "stacked", soak: bool = False) -> dict:
+             input: str = "stacked", soak: bool = False, namespace: str = "/") -> dict:
     from vkd_train.launch.ros_eval import RosLoop
 
     env_params, head_params = INPUTS[input]
-    loop = RosLoop(env, head, teacher, ckpt, seed=seed, episodes=0, env_params=env_params, head_params=head_params)
+    loop = RosLoop(env, head, teacher, ckpt, seed=seed, episodes=0, env_params=env_params, head_params=head_params,
+                   namespace=namespace)
     try:
         d = lambda: loop.diagnostics.get("vkd/env_node", {})  # noqa: E731
         loop.spin_until(lambda: int(d().get("steps", 0)) >= 20, 120, "the loop to start")
@@ -119,7 +122,7 @@ def over_ros(env: str, head: str, teacher: Path, ckpt: Path | None, steps: int, 
     return out
 
 
-def measure(env: str, steps: int, seed: int, heads=HEADS, inputs=("stacked",)) -> list[dict]:
+def measure(env: str, steps: int, seed: int, heads=HEADS, inputs=("stacked",), namespace: str = "/") -> list[dict]:
     from vkd_policy import load_policy, make_head
     from vkd_policy.paths import default_head_path, default_teacher_path
     from vkd_policy.policy import save_head
@@ -139,15 +142,16 @@ def measure(env: str, steps: int, seed: int, heads=HEADS, inputs=("stacked",)) -
         policy = tpol if head == "teacher" else load_policy(ckpt, teacher=teacher)
         local = in_process(policy, env, min(steps, 2000), seed)
         for kind in inputs:
-            rows.append({"head": head, "in_process": local, "ros": over_ros(env, head, teacher, ckpt, steps, seed, kind)})
+            rows.append({"head": head, "in_process": local, "ros": over_ros(env, head, teacher, ckpt, steps, seed, kind,
+                                                                                 namespace=namespace)})
     return rows
 
 
-def soak(env: str, steps: int, seed: int, head: str, input: str) -> dict:
+def soak(env: str, steps: int, seed: int, head: str, input: str, namespace: str = "/") -> dict:
     from vkd_policy.paths import default_head_path, default_teacher_path
 
     ckpt = None if head == "teacher" else default_head_path(env, head)
-    r = over_ros(env, head, default_teacher_path(env), ckpt, steps, seed, input, soak=True)
+    r = over_ros(env, head, default_teacher_path(env), ckpt, steps, seed, input, soak=True, namespace=namespace)
     c = r["env_counts"]
     # lockstep: every step applied exactly one answer; nothing refused or answered twice, no answer missing
     r["no_lost_or_repeated_step"] = c["stale"] == c["duplicate"] == c["malformed"] == 0
@@ -158,7 +162,7 @@ def soak(env: str, steps: int, seed: int, head: str, input: str) -> dict:
 def run(args: argparse.Namespace) -> int:
     inputs = tuple(dict.fromkeys(args.input))
     if args.soak:
-        r = soak(args.env, args.soak, args.seed, args.heads[0], inputs[0])
+        r = soak(args.env, args.soak, args.seed, args.heads[0], inputs[0], check_namespace(args.namespace))
         if args.json:
             print(json.dumps(r, indent=2))
         else:
@@ -170,7 +174,7 @@ def run(args: argparse.Namespace) -> int:
                   f"{r['rss_growth_mb']['head_node']:+.1f} MB (target < {SOAK_RSS_MB:.0f} MB): "
                   f"{'met' if r['memory_ok'] else 'NOT met'}")
         return 0 if r["no_lost_or_repeated_step"] and r["memory_ok"] else 1
-    rows = measure(args.env, args.steps, args.seed, tuple(args.heads), inputs)
+    rows = measure(args.env, args.steps, args.seed, tuple(args.heads), inputs, check_namespace(args.namespace))
     if args.json:
         print(json.dumps(rows, indent=2))
         return 0

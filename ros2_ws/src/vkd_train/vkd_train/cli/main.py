@@ -54,6 +54,11 @@ def _domain(text: str) -> int:
     return value
 
 
+def _namespace(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--namespace", default="/", metavar="NS",
+                   help="ROS namespace of the nodes it starts (e.g. /robot1: topics /robot1/vkd/...; default /)")
+
+
 def _seed(p: argparse.ArgumentParser, default: int = 0) -> None:
     p.add_argument("--seed", type=COUNT, default=default, help=f"random seed (default {default})")
 
@@ -98,6 +103,20 @@ def build_parser() -> argparse.ArgumentParser:
     _json(p)
     p.set_defaults(func=_target("vkd_train.learn.evaluation:run"))
 
+    p = sub.add_parser("video", help="render a policy's greedy episodes as a video (full-size frame, policy input, action, logits)",
+                       description="Run greedy episodes as `vkd evaluate` does (episode k seeded SEED + k) and write them, "
+                       "concatenated, into one video: per step the env's full-size render beside the policy's 84x84 input, "
+                       "with step, action and logits drawn below.")
+    p.add_argument("--policy", required=True, help="a teacher or head checkpoint (a head is composed with its teacher)")
+    p.add_argument("--env", choices=ENVS, required=True, help="pixel environment")
+    p.add_argument("--episodes", type=POSITIVE_INT, default=1, help="episodes, one after another in one file (default 1)")
+    p.add_argument("--out", required=True, help="video file to write: .mp4 (mp4v), or .avi (MJPG); an existing file is replaced")
+    p.add_argument("--teacher", default=None, help="teacher checkpoint for a head (default: the one the head names)")
+    p.add_argument("--fps", type=POSITIVE, default=None, help="frames per second (default: the env's own, CartPole 50, Acrobot 15)")
+    p.add_argument("--max-steps", type=POSITIVE_INT, default=None, help="at most this many steps per episode (default: all, up to 500)")
+    _seed(p)
+    p.set_defaults(func=_target("vkd_train.learn.video:run"))
+
     p = sub.add_parser("record", help="record teacher rollouts over ROS 2 into an MCAP bag")
     p.add_argument("--teacher", required=True, help="teacher checkpoint that acts and labels every step")
     p.add_argument("--env", choices=ENVS, required=True, help="pixel environment")
@@ -108,7 +127,22 @@ def build_parser() -> argparse.ArgumentParser:
     _seed(p)
     p.add_argument("--domain-id", type=_domain, default=None,
                    help="ROS_DOMAIN_ID for the recording's nodes (default: a private one derived from the pid)")
+    _namespace(p)
     p.set_defaults(func=_target("vkd_train.launch.record:run"))
+
+    p = sub.add_parser("launch", help="run one robot's loop (env_node + head_node) in a namespace until Ctrl-C",
+                       description="Start env_node and head_node in --namespace on this shell's ROS_DOMAIN_ID, print "
+                                   "each finished episode, stop both cleanly on Ctrl-C. Inspect it from another "
+                                   "shell: `ros2 topic hz /robot1/vkd/action`, `ros2 lifecycle get /robot1/head_node`.")
+    p.add_argument("--env", choices=ENVS, default="cartpole", help="pixel environment (default cartpole)")
+    p.add_argument("--head", choices=["teacher", *HEADS], default="angle", help="policy to serve (default angle)")
+    p.add_argument("--head-checkpoint", default=None, help="head checkpoint (default: the shipped one, models/heads/)")
+    p.add_argument("--teacher", default=None, help="teacher checkpoint (default: the shipped one, models/teachers/)")
+    p.add_argument("--episodes", type=COUNT, default=0, help="stop after N episodes (default 0: until Ctrl-C)")
+    p.add_argument("--domain-id", type=_domain, default=None, help="ROS_DOMAIN_ID (default: this shell's, else 0)")
+    _namespace(p)
+    _seed(p)
+    p.set_defaults(func=_target("vkd_train.launch.robot:run"))
 
     p = sub.add_parser("bag", help="inspect, replay or repair recorded bags")
     bag = p.add_subparsers(dest="bag_command", metavar="BAG_COMMAND", required=True)
@@ -123,7 +157,14 @@ def build_parser() -> argparse.ArgumentParser:
             q.add_argument("--mode", choices=("lockstep", "rate"), default="lockstep",
                            help="lockstep: next observation once the previous is answered; rate: at --rate Hz")
             q.add_argument("--rate", type=float, default=50.0, help="observations per second in rate mode")
+            _namespace(q)
         q.set_defaults(func=_target(f"vkd_train.bags.tools:{name}"))
+    q = bag.add_parser("video", help="render one recorded episode as a video (frame, observation stack, teacher action, logits)")
+    q.add_argument("path", help="bag directory")
+    q.add_argument("--episode", type=COUNT, default=0, help="the recorded episode number (default 0; `vkd bag info` counts them)")
+    q.add_argument("--out", required=True, help="video file to write: .mp4 (mp4v), or .avi (MJPG); an existing file is replaced")
+    q.add_argument("--fps", type=POSITIVE, default=None, help="frames per second (default: the env's own, CartPole 50, Acrobot 15)")
+    q.set_defaults(func=_target("vkd_train.learn.video:run_bag"))
 
     p = sub.add_parser("agreement", help="action agreement and KL of a student against a recorded teacher")
     p.add_argument("--bag", required=True, help="KD bag directory recorded by the teacher")
@@ -207,6 +248,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "and node memory growth < 20 MB (exit 1 if not)")
     _seed(q)
     _json(q)
+    _namespace(q)
     q.set_defaults(func=_target("vkd_train.bench.loop:run"))
     q = bench.add_parser("noise", help="VQC heads with shots and noise: fused vs PennyLane default.mixed and default.qubit(shots)")
     q.add_argument("--samples", type=POSITIVE_INT, default=1,

@@ -1,8 +1,9 @@
-"""Where vkd finds ``ros2``, and which private DDS domain a loop it starts runs on."""
+"""Where vkd finds ``ros2``, which private DDS domain a loop it starts runs on, and in which namespace."""
 from __future__ import annotations
 
 import fcntl
 import os
+import re
 import shutil
 import sys
 
@@ -62,3 +63,25 @@ def claim_domain(domains: range = PRIVATE_DOMAINS) -> int:
 def private_domain() -> int:
     """The private ROS_DOMAIN_ID (51..100) of this process's loops: :func:`claim_domain`."""
     return claim_domain(PRIVATE_DOMAINS)
+
+
+_NAMESPACE = re.compile(r"^(/[A-Za-z_][A-Za-z0-9_]*)+$")
+
+
+def check_namespace(text: str) -> str:
+    """``text`` as an absolute ROS namespace (``robot1`` -> ``/robot1``; ``""`` or ``/`` -> ``/``).
+
+    Raises:
+        VkdError: not a ROS namespace (tokens of letters, digits and ``_``, not starting with a digit).
+    """
+    ns = "/" + text.strip().strip("/") if text.strip().strip("/") else "/"
+    if ns != "/" and (not _NAMESPACE.match(ns) or "__" in ns):
+        raise VkdError(f"--namespace {text!r} is not a ROS namespace",
+                       "pass e.g. --namespace /robot1 (letters, digits and _, separated by /, not starting with a digit)")
+    return ns
+
+
+def namespace_args(namespace: str | None) -> list[str]:
+    """The ``--ros-args`` remapping that starts a node in ``namespace`` (nothing for the root namespace)."""
+    ns = check_namespace(namespace or "/")
+    return [] if ns == "/" else ["-r", f"__ns:={ns}"]

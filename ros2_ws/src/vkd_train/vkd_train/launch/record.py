@@ -21,7 +21,7 @@ from pathlib import Path
 from vkd_env.envs import ENV_IDS
 from vkd_env.errors import VkdError
 from vkd_train.bags.provenance import build as provenance
-from vkd_train.launch.processes import private_domain, ros2_command
+from vkd_train.launch.processes import check_namespace, namespace_args, private_domain, ros2_command
 
 
 def run(args: argparse.Namespace) -> int:
@@ -55,13 +55,14 @@ def run(args: argparse.Namespace) -> int:
     prov = base64.b64encode(json.dumps(provenance(teacher, args.env, args.seed, args.episodes or -1)
                                        | ({"min_steps": steps} if steps else {})).encode()).decode()
     ros2 = ros2_command()
-    recorder = subprocess.Popen([ros2, "run", "vkd_train", "recorder", "--ros-args", "-p", f"teacher:={teacher}",
+    ns = namespace_args(check_namespace(getattr(args, "namespace", "/")))
+    recorder = subprocess.Popen([ros2, "run", "vkd_train", "recorder", "--ros-args", *ns, "-p", f"teacher:={teacher}",
                                  "-p", f"out:={out}", "-p", f"episodes:={args.episodes}", "-p", f"min_steps:={steps or 0}",
                                  "-p", f"provenance_b64:={prov}"],
                                 env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     env_log = tempfile.NamedTemporaryFile("w+", prefix="vkd-record-env_node-", suffix=".log", delete=False)
     with env_log:  # a file, not an unread pipe: a full pipe would block the env node
-        env_node = subprocess.Popen([ros2, "run", "vkd_env", "env_node", "--ros-args", "-p", f"env:={args.env}",
+        env_node = subprocess.Popen([ros2, "run", "vkd_env", "env_node", "--ros-args", *ns, "-p", f"env:={args.env}",
                                      "-p", f"seed:={args.seed}", "-p", f"episodes:={args.episodes}"],
                                     env=env, stdin=subprocess.DEVNULL, stdout=env_log, stderr=subprocess.STDOUT)
     bar = tqdm(total=steps or args.episodes, desc=f"record {out.name}", unit="step" if steps else "ep")

@@ -1,7 +1,7 @@
 """Evaluation over ROS 2: ``env_node`` + ``head_node`` as real processes in lockstep.
 
 :func:`evaluate_over_ros` starts both with ``ros2 run`` on a private DDS domain, collects the
-episode results the env publishes on ``/vkd/episode``, and stops both. With the same policy, env
+episode results the env publishes on ``vkd/episode``, and stops both. With the same policy, env
 and seeds it gives the same episode returns as :func:`vkd_train.learn.evaluation.evaluate` in-process
 (tested): episode k is seeded ``seed + k`` in both.
 """
@@ -17,7 +17,7 @@ import time
 from pathlib import Path
 
 from vkd_env.errors import VkdError
-from vkd_train.launch.processes import private_domain, ros2_command
+from vkd_train.launch.processes import check_namespace, namespace_args, private_domain, ros2_command
 
 
 class RosLoop:
@@ -25,20 +25,23 @@ class RosLoop:
 
     def __init__(self, env: str, head: str, teacher: str | Path, head_checkpoint: str | Path | None = None,
                  seed: int = 0, episodes: int = 0, domain: int | None = None, backend: str = "fused",
-                 attach=None, env_params: dict | None = None, head_params: dict | None = None):
+                 attach=None, env_params: dict | None = None, head_params: dict | None = None,
+                 namespace: str = "/"):
         """``attach(node)``, if given, is called with the listener node before any process starts (to add
         subscriptions of one's own, e.g. a per-step trace); its result is kept as ``self.attached``. With
-        a listener attached, the loop restarts the episode (``/vkd/reset``) once the listener has matched
+        a listener attached, the loop restarts the episode (``vkd/reset``) once the listener has matched
         the head as well, so every step from ``self.first_episode`` on is seen whole (a DDS volatile
         writer does not resend to a reader that matched late, and an episode can end before discovery does).
         ``env_params`` are more ``env_node`` parameters (e.g. ``{"resend_s": 30.0}``), ``head_params`` more
-        ``head_node`` ones (e.g. ``{"input": "frames"}``)."""
+        ``head_node`` ones (e.g. ``{"input": "frames"}``). ``namespace``: both nodes and the listener run in
+        it (``-r __ns:=``), so loops in different namespaces share a domain without crossing over."""
         import rclpy
         from diagnostic_msgs.msg import DiagnosticArray
         from rclpy.node import Node
 
         from vkd_env.topics import EPISODE_SUB_QOS, EPISODE_TOPIC
 
+        self.namespace = check_namespace(namespace)
         self.domain = domain if domain is not None else private_domain()
         # Each node's output goes to a file, never to an unread pipe (a full pipe would block the node).
         self.log_dir = Path(tempfile.mkdtemp(prefix="vkd-ros-loop-"))
@@ -49,13 +52,14 @@ class RosLoop:
         if head_checkpoint:
             head_args += ["-p", f"head_checkpoint:={head_checkpoint}"]
         head_args += [a for k, v in (head_params or {}).items() for a in ("-p", f"{k}:={v}")]
-        self.head_cmd = [ros2_command(), "run", "vkd_policy", "head_node", "--ros-args", *head_args]
-        self.env_cmd = [ros2_command(), "run", "vkd_env", "env_node", "--ros-args", "-p", f"env:={env}",
+        ns = namespace_args(self.namespace)
+        self.head_cmd = [ros2_command(), "run", "vkd_policy", "head_node", "--ros-args", *ns, *head_args]
+        self.env_cmd = [ros2_command(), "run", "vkd_env", "env_node", "--ros-args", *ns, "-p", f"env:={env}",
                         "-p", f"seed:={seed}", "-p", f"episodes:={episodes}",
                         *[a for k, v in (env_params or {}).items() for a in ("-p", f"{k}:={v}")]]
         self.context = rclpy.Context()
         rclpy.init(context=self.context, domain_id=self.domain)
-        self.node = Node("vkd_ros_eval", context=self.context)
+        self.node = Node("vkd_ros_eval", namespace=self.namespace, context=self.context)
         self.executor = rclpy.executors.SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
         self.episodes: list[dict] = []
@@ -93,7 +97,7 @@ class RosLoop:
                 raise
 
     def restart_episode(self, timeout: float = 30.0) -> int:
-        """Abandon the env's episode in progress (``/vkd/reset``); the number of the episode it started."""
+        """Abandon the env's episode in progress (``vkd/reset``); the number of the episode it started."""
         from std_srvs.srv import Trigger
 
         from vkd_env.topics import RESET_SERVICE
@@ -157,8 +161,11 @@ class RosLoop:
             self.episodes.append({kv.key: kv.value for kv in s.values} | {"_received": time.monotonic()})
 
     def _on_diag(self, msg) -> None:
+        """Keep this loop's statuses, by their root-namespace names (``vkd/head_node``) whatever the namespace."""
+        prefix = self.namespace.strip("/") + "/" if self.namespace != "/" else ""
         for s in msg.status:
-            self.diagnostics[s.name] = {kv.key: kv.value for kv in s.values} | {"_message": s.message}
+            if s.name.startswith(prefix):
+                self.diagnostics[s.name[len(prefix):]] = {kv.key: kv.value for kv in s.values} | {"_message": s.message}
 
     def spin_until(self, predicate, timeout: float, what: str) -> None:
         """Spin the listener until ``predicate()``; a node that fails, or an env_node that finished without

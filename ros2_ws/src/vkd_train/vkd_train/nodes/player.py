@@ -1,10 +1,10 @@
-"""``player``: replays a bag's recorded observations onto ``/vkd/observation``.
+"""``player``: replays a bag's recorded observations onto ``vkd/observation``.
 
 ``ros2 run vkd_train player --ros-args -p bag:=PATH [-p mode:=lockstep|rate] [-p rate_hz:=50.0]``
 
 Each observation keeps its recorded stamp, so a policy's answer joins the recorded step by stamp.
 ``rate`` publishes at ``rate_hz`` and then waits ``answer_wait_s`` for late answers; ``lockstep``
-(default) publishes the next observation only when the answer (``/vkd/action``, same stamp) to the
+(default) publishes the next observation only when the answer (``vkd/action``, same stamp) to the
 previous one has arrived, so a student runs on the teacher's data at its own speed. At the end it
 prints how many observations were answered and how often the answers agreed with the recorded
 teacher actions (over the answered ones); in rate mode it warns about every observation that went
@@ -48,6 +48,9 @@ class PlayerNode(Node):
         super().__init__("player")
         p = {name: declare_checked(self, name, default, description, read_only=True, **limits)
              for name, default, description, limits in PARAMETERS}
+        from vkd_env.spin import check_parameter_names
+
+        check_parameter_names(self)  # a name no player has (-p or a params file): refused by name
         from vkd_train.bags.dataset import read_bag, read_observations
 
         path = p["bag"]

@@ -4,8 +4,8 @@
 (``vkd record`` also passes ``provenance_b64``: the bag's provenance, JSON in base64).
 
 For each observation it computes phi = f_T(o), the teacher logits z^T and a^T = argmax z^T,
-answers with the action (``/vkd/action``, stamped like the observation), and when env_node's
-``/vkd/transition`` for that stamp arrives, writes the complete step (observation, features,
+answers with the action (``vkd/action``, stamped like the observation), and when env_node's
+``vkd/transition`` for that stamp arrives, writes the complete step (observation, features,
 logits + action, transition) under the step's stamp. Episode results are recorded too. It exits
 after ``episodes`` results, or at the first episode end once ``min_steps`` steps are recorded
 (0 = until stopped).
@@ -46,11 +46,38 @@ PARAMETERS = (
 )
 
 
+def _with_frames(writer_class):
+    """``writer_class`` (``KDBagWriter``) that also writes each step's newest frame (``/vkd/frame``, a
+    mono8 Image) under the step's stamp, right after its observation, so it lands in the block's image
+    chunks: feature-level readers never decompress it, and a cut-back block loses both together."""
+
+    class FrameWriter(writer_class):
+        def __init__(self, *args, **kwargs) -> None:
+            self.frames: dict[int, bytes] = {}
+            super().__init__(*args, **kwargs)
+
+        def add_step(self, stamp: int, obs: bytes, features: bytes, action: bytes, transition: bytes,
+                     frame: bytes | None = None) -> None:
+            if frame is not None:
+                self.frames[stamp] = frame
+            super().add_step(stamp, obs, features, action, transition)
+
+        def _write(self, topic: str, stamp: int, data: bytes) -> None:
+            super()._write(topic, stamp, data)
+            if topic == bf.OBS and stamp in self.frames:
+                super()._write(bf.FRAME, stamp, self.frames.pop(stamp))
+
+    return FrameWriter
+
+
 class RecorderNode(Node):
     def __init__(self) -> None:
         super().__init__("recorder")
         p = {name: declare_checked(self, name, default, description, read_only=True, **limits)
              for name, default, description, limits in PARAMETERS}
+        from vkd_env.spin import check_parameter_names
+
+        check_parameter_names(self)  # a name no recorder has (-p or a params file): refused before the bag is made
         import base64
         import binascii
         import json
@@ -82,7 +109,7 @@ class RecorderNode(Node):
                            "leave it empty, or pass what vkd record passes") from None
         if not isinstance(provenance, dict):
             raise VkdError("parameter provenance_b64 must encode a JSON object", "leave it empty")
-        self.writer = KDBagWriter(out, provenance, block_steps=p["block_steps"])
+        self.writer = _with_frames(KDBagWriter)(out, provenance, block_steps=p["block_steps"])
         self.pending: dict[int, tuple] = {}
         self.answered: dict[int, None] = {}  # recent stamps we answered (bounded): an episode result must end on one
         self.counts = {"answered": 0, "episodes": 0, "malformed": 0, "foreign": 0, "pending_dropped": 0,
@@ -128,7 +155,8 @@ class RecorderNode(Node):
         logits = self.policy.head(phi)[0].detach().numpy().astype(np.float32)
         action = int(np.argmax(logits))
         self.pending.pop(stamp, None)  # a re-sent observation moves to the back
-        self.pending[stamp] = (serialize_message(msg), phi[0].numpy(), logits, action)
+        frame = bf.encode_frame(stamp, obs[-1], msg.header.frame_id)  # /vkd/frame: the newest frame, mono8
+        self.pending[stamp] = (serialize_message(msg), phi[0].numpy(), logits, action, frame)
         while len(self.pending) > self.max_pending:  # bounded: resets and lost transitions leave entries behind
             dropped = next(iter(self.pending))
             del self.pending[dropped]
@@ -170,10 +198,10 @@ class RecorderNode(Node):
             if self.counts["unmatched_transitions"] == 1:
                 self.get_logger().warning(f"transition {stamp} answers no observation of ours; skipped (logged once)")
             return
-        obs_cdr, phi, logits, action = part
+        obs_cdr, phi, logits, action, frame = part
         self._guard(lambda: self.writer.add_step(stamp, obs_cdr, bf.encode_features(phi),
                                                  bf.encode_action(stamp, logits, action),
-                                                 bf.encode_transition(stamp, list(msg.position))))
+                                                 bf.encode_transition(stamp, list(msg.position)), frame=frame))
         self._check_done()
 
     def _check_done(self) -> None:

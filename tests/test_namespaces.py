@@ -1,0 +1,123 @@
+"""Namespaces: two env/head pairs in ``/a`` and ``/b`` on one ROS domain at once.
+
+Every vkd topic and service is relative, so ``-r __ns:=/a`` moves a node's whole contract to
+``/a/vkd/...``. Each pair must drive its own episodes exactly as in-process evaluation does (per step:
+observation hash, logits, action), and nothing of one pair may reach the other: the pairs serve
+different heads (the Angle head in ``/a``, D8 in ``/b``, each stamping its answers with its head's
+name) on different seeds, and a listener in the root namespace sees no vkd traffic at all.
+"""
+from __future__ import annotations
+
+from concurrent.futures import ThreadPoolExecutor
+
+import pytest
+
+from steptrace import action_shares, assert_same_steps, ros_trace
+from vkd_policy import load_policy, paths
+from vkd_train.launch.processes import check_namespace, namespace_args, private_domain
+from vkd_train.learn.evaluation import trace
+
+ENV = "acrobot"
+PAIRS = {"/a": ("angle", 41), "/b": ("d8", 42)}  # namespace -> (head, seed)
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_two_pairs_in_namespaces_each_equal_in_process_and_never_cross():
+    import rclpy
+    from rclpy.node import Node
+    from sensor_msgs.msg import Image, Joy
+
+    from vkd_env.topics import ACTION_QOS, OBS_SUB_QOS
+
+    domain = private_domain()  # both pairs on this one domain: only the namespaces keep them apart
+    teacher = paths.default_teacher_path(ENV)
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=domain)
+    spy = Node("root_spy", context=context)  # root namespace: /vkd/observation, /vkd/action
+    heard: list[str] = []
+    spy.create_subscription(Image, "vkd/observation", lambda m: heard.append("observation"), OBS_SUB_QOS)
+    spy.create_subscription(Joy, "vkd/action", lambda m: heard.append("action"), ACTION_QOS)
+    executor = rclpy.executors.SingleThreadedExecutor(context=context)
+    executor.add_node(spy)
+
+    def run(ns: str):
+        head, seed = PAIRS[ns]
+        return ros_trace(ENV, head, teacher, paths.default_head_path(ENV, head), 2, seed=seed,
+                         namespace=ns, domain=domain)
+
+    try:
+        with ThreadPoolExecutor(2) as pool:
+            futures = {ns: pool.submit(run, ns) for ns in PAIRS}
+            topics, root_publishers = set(), 0  # the graph while the pairs run
+            while not all(f.done() for f in futures.values()):
+                executor.spin_once(timeout_sec=0.1)
+                topics |= {name for name, _ in spy.get_topic_names_and_types()}
+                root_publishers = max(root_publishers, spy.count_publishers("/vkd/observation")
+                                      + spy.count_publishers("/vkd/action"))
+            results = {ns: f.result() for ns, f in futures.items()}
+    finally:
+        executor.shutdown()
+        spy.destroy_node()
+        rclpy.shutdown(context=context)
+
+    stamps = {}
+    for ns, (episodes, got, _, head_diag) in results.items():
+        head, seed = PAIRS[ns]
+        ckpt = paths.default_head_path(ENV, head)
+        want = trace(load_policy(ckpt, teacher=teacher), ENV, len(episodes), seed=seed, first=episodes.start)
+        assert sorted(action_shares(want, 3))[-2] >= 0.2, f"{head}: the frames must decide the action"
+        assert_same_steps(got, want, what=f"{head} in {ns}")
+        assert {s["head"] for s in got} == {head}, f"{ns} heard answers of another head"
+        assert head_diag["head"] == head  # the loop's diagnostics are its own namespace's (a/vkd/head_node)
+        stamps[ns] = {s["stamp"] for s in got}
+    assert not stamps["/a"] & stamps["/b"]
+    assert heard == [], f"the root namespace heard {len(heard)} vkd messages"
+    for ns in PAIRS:
+        assert f"{ns}/vkd/observation" in topics and f"{ns}/vkd/action" in topics, sorted(topics)
+    assert root_publishers == 0
+
+
+@pytest.mark.parametrize("text,want", [("robot1", "/robot1"), ("/robot1/", "/robot1"), ("/a/b_2", "/a/b_2"),
+                                       ("", "/"), ("/", "/")])
+def test_namespace_forms(text, want):
+    assert check_namespace(text) == want
+    assert namespace_args(text) == ([] if want == "/" else ["-r", f"__ns:={want}"])
+
+
+@pytest.mark.parametrize("bad", ["1robot", "/a b", "/a/-x", "/a//b/c d", "/__x"])
+def test_bad_namespace_is_a_clear_error(bad):
+    from vkd_env.errors import VkdError
+
+    with pytest.raises(VkdError, match="is not a ROS namespace"):
+        check_namespace(bad)
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_vkd_launch_runs_a_robot_in_its_namespace_on_the_shells_domain_until_ctrl_c(procs):
+    import shutil
+    import signal
+
+    import rclpy
+    from rclpy.node import Node
+
+    from conftest import wait_for
+
+    proc = procs.start([shutil.which("vkd"), "launch", "--env", ENV, "--head", "d8", "--namespace", "/r1"])
+    context = rclpy.Context()
+    rclpy.init(context=context)  # this shell's (the test run's) domain: vkd launch is on it too
+    node = Node("launch_probe", context=context)
+    try:
+        wait_for(lambda: "episode 0: return" in procs.log(proc), 120, what="the first episode")
+        wait_for(lambda: node.count_publishers("/r1/vkd/action") == 1 and node.count_publishers("/vkd/action") == 0,
+                 20, what="the head's answers on /r1/vkd/action")
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(timeout=60) == 0, procs.log(proc)
+        wait_for(lambda: node.count_publishers("/r1/vkd/action") == 0, 20, what="the head to be gone")
+    finally:
+        node.destroy_node()
+        rclpy.shutdown(context=context)
+    log = procs.log(proc)
+    assert "vkd launch: stopped after" in log and "Traceback" not in log, log
+    assert "/r1/vkd/observation -> /r1/head_node -> /r1/vkd/action" in log

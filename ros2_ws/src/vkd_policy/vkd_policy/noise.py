@@ -28,6 +28,12 @@ on the wires the gate acted on,
 * readout: the per-qubit confusion [[1 - p01, p10], [p01, 1 - p10]] on the final populations
   (<Z> -> (1 - p01 - p10) <Z> + (p10 - p01) per qubit).
 
+**Per-wire strengths** (:class:`LocalNoiseModel`): the same channels in the same places, each wire and each
+CNOT of the rings with its own strengths, an optional channel after the embedding, an optional 1-qubit
+depolarising channel per wire after each CNOT, and optionally the frame of each CNOT's per-wire channels (on
+hardware a CNOT is a native gate between 1-qubit gates, a CZ between Hadamards on the target); what :func:`vkd_policy.device.effective_model` derives from a
+device's calibration. ``NoiseModel.local(n)`` is a NoiseModel in that form (same numbers).
+
 **The density-matrix simulation.** rho is kept as a [B, 4^n] tensor in an interleaved layout: one
 base-4 digit 2 r_q + c_q per qubit (row bit, column bit), so a channel on one qubit or on two
 neighbouring qubits is one matrix product of its superoperator (4 x 4 or 16 x 16) with a view of rho,
@@ -158,6 +164,139 @@ class NoiseModel:
             parts.append(f"readout={p01!r}" if p01 == p10 else f"readout={p01!r}/{p10!r}")
         return ",".join(parts) or "none"
 
+    def local(self, n_qubits: int) -> "LocalNoiseModel":
+        """The same model as a :class:`LocalNoiseModel` on ``n_qubits`` wires (every wire and CNOT alike)."""
+        one = (self.depolarizing_1q, self.amplitude_damping, self.phase_damping)
+        two = (self.depolarizing_2q,) + (0.0, *one[1:]) * 2  # no extra depolarising on a or b after a CNOT
+        return LocalNoiseModel(one_qubit=(one,) * n_qubits, two_qubit=((two,) * n_qubits,) * fused.LAYERS,
+                               readout=(self.readout,) * n_qubits)
+
+
+def _rows(value, rows: int | None, width: int, name: str) -> tuple:
+    """A tuple of ``rows`` tuples of ``width`` probabilities (rows None: any number), else a ValueError naming ``name``."""
+    if isinstance(value, (str, bytes)) or not hasattr(value, "__len__") or (rows is not None and len(value) != rows):
+        raise ValueError(f"{name} must be {rows if rows is not None else 'a sequence of'} rows of {width} "
+                         f"probabilities, got {value!r}")
+    out = []
+    for i, row in enumerate(value):
+        if isinstance(row, (str, bytes)) or not hasattr(row, "__len__") or len(row) != width:
+            raise ValueError(f"{name}[{i}] must be {width} probabilities, got {row!r}")
+        out.append(tuple(_probability(v, f"{name}[{i}][{j}]") for j, v in enumerate(row)))
+    return tuple(out)
+
+
+def _frames(value, n: int) -> tuple:
+    """LAYERS x n pairs of 2 x 2 unitaries as nested tuples of complex, else a ValueError naming the entry."""
+    if isinstance(value, (str, bytes)) or not hasattr(value, "__len__") or len(value) != fused.LAYERS:
+        raise ValueError(f"frames must have {fused.LAYERS} layers of {n} (U_a, U_b) pairs, got {value!r}")
+    out = []
+    for l, layer in enumerate(value):
+        if not hasattr(layer, "__len__") or len(layer) != n:
+            raise ValueError(f"frames[{l}] must have {n} (U_a, U_b) pairs")
+        row = []
+        for k, pair in enumerate(layer):
+            try:
+                us = [np.asarray(u, dtype=np.complex128) for u in pair]
+            except (TypeError, ValueError):
+                raise ValueError(f"frames[{l}][{k}] must be two 2 x 2 unitaries, got {pair!r}") from None
+            if len(us) != 2 or any(u.shape != (2, 2) or not np.allclose(u @ u.conj().T, np.eye(2), atol=1e-9)
+                                   for u in us):
+                raise ValueError(f"frames[{l}][{k}] must be two 2 x 2 unitaries, got {pair!r}")
+            row.append(tuple(tuple(tuple(complex(v) for v in r) for r in u) for u in us))
+        out.append(tuple(row))
+    return tuple(out)
+
+
+def _transfers(value, n: int) -> tuple:
+    """LAYERS x n pairs of 4 x 4 trace-preserving Pauli transfer matrices as nested tuples of floats."""
+    if isinstance(value, (str, bytes)) or not hasattr(value, "__len__") or len(value) != fused.LAYERS:
+        raise ValueError(f"between must have {fused.LAYERS} layers of {n} (T_a, T_b) pairs, got {value!r}")
+    out = []
+    for l, layer in enumerate(value):
+        if not hasattr(layer, "__len__") or len(layer) != n:
+            raise ValueError(f"between[{l}] must have {n} (T_a, T_b) pairs")
+        row = []
+        for k, pair in enumerate(layer):
+            try:
+                ts = [np.asarray(t, dtype=np.float64) for t in pair]
+            except (TypeError, ValueError):
+                raise ValueError(f"between[{l}][{k}] must be two 4 x 4 Pauli transfer matrices, got {pair!r}") from None
+            if len(ts) != 2 or any(t.shape != (4, 4) or not np.allclose(t[0], [1, 0, 0, 0], atol=1e-12)
+                                   or not np.isfinite(t).all() for t in ts):
+                raise ValueError(f"between[{l}][{k}] must be two 4 x 4 trace-preserving Pauli transfer matrices "
+                                 f"(first row 1, 0, 0, 0), got {pair!r}")
+            row.append(tuple(tuple(tuple(float(v) for v in r) for r in t) for t in ts))
+        out.append(tuple(row))
+    return tuple(out)
+
+
+@dataclass(frozen=True)
+class LocalNoiseModel:
+    """The channel rule of this module with its own strengths on every wire and every CNOT of the rings: what a
+    device's calibration gives (:func:`vkd_policy.device.effective_model` derives one). The same channels in
+    the same places as :class:`NoiseModel` (``NoiseModel.local(n)`` is that model in this form):
+
+    * ``one_qubit[q] = (p1, gamma, lambda)``: after every 1-qubit gate on wire q (DepolarizingChannel(p1),
+      AmplitudeDamping(gamma), PhaseDamping(lambda));
+    * ``two_qubit[l][q] = (p2, p1_a, gamma_a, lambda_a, p1_b, gamma_b, lambda_b)``: after CNOT(a, b) =
+      CNOT(q, q+1 mod n) of layer l: the 2-qubit depolarising channel on (a, b), then DepolarizingChannel(p1_a),
+      AmplitudeDamping(gamma_a), PhaseDamping(lambda_a) on a, then the same on b (NoiseModel's rule has
+      p1_a = p1_b = 0; a device's SWAPs between two CNOTs of a wire land there);
+    * ``readout[q] = (p01, p10)``: wire q's readout confusion;
+    * ``preparation[q] = (p1, gamma, lambda)``: the same three channels on wire q after the embedding (the
+      amplitude embedding, or the angle embedding's RY after its own channels): on hardware the amplitude
+      head's state preparation is a long circuit of its own; ``()`` (the default) adds nothing there,
+      :class:`NoiseModel`'s rule;
+    * ``frames[l][q] = (U_a, U_b)``: 2 x 2 unitaries (nested tuples of complex numbers) in whose frame the
+      per-wire channels after that CNOT act, U N U^dagger: on hardware a CNOT is a native gate G between
+      1-qubit gates, CNOT = (U_a (x) U_b) G (C (x) D), and G's errors fall before U_a, U_b (for a CZ: U_a = I,
+      U_b = H); a 2-qubit depolarising channel is the same in any frame, amplitude damping is not.
+      ``()`` (the default): no change of frame;
+    * ``between[l][q] = (T_a, T_b)``: one more 1-qubit channel on a and on b after that CNOT's own, any channel,
+      given by its Pauli transfer matrix (4 x 4 real, T[i][j] = Tr(P_i E(P_j)) / 2 over I, X, Y, Z; first row
+      1, 0, 0, 0): what happens to the wires between this CNOT and their next gate (a device's SWAPs). In the
+      second ring (simulated on populations) its populations must not read coherences (T[3][1] = T[3][2] = 0);
+      ``()``: nothing."""
+
+    one_qubit: tuple
+    two_qubit: tuple
+    readout: tuple
+    preparation: tuple = ()
+    frames: tuple = ()
+    between: tuple = ()
+
+    def __post_init__(self):
+        one = _rows(self.one_qubit, None, 3, "one_qubit")
+        n = len(one)
+        if n < 1:
+            raise ValueError("one_qubit must have a row per wire, got none")
+        if (isinstance(self.two_qubit, (str, bytes)) or not hasattr(self.two_qubit, "__len__")
+                or len(self.two_qubit) != fused.LAYERS):
+            raise ValueError(f"two_qubit must have {fused.LAYERS} layers of {n} CNOTs, got {self.two_qubit!r}")
+        two = tuple(_rows(layer, n, 7, f"two_qubit[{l}]") for l, layer in enumerate(self.two_qubit))
+        readout = _rows(self.readout, n, 2, "readout")
+        prep = _rows(self.preparation, n, 3, "preparation") if len(self.preparation) else ()
+        frames = _frames(self.frames, n) if len(self.frames) else ()
+        between = _transfers(self.between, n) if len(self.between) else ()
+        for name, value in (("one_qubit", one), ("two_qubit", two), ("readout", readout), ("preparation", prep),
+                            ("frames", frames), ("between", between)):
+            object.__setattr__(self, name, value)
+
+    @property
+    def n_qubits(self) -> int:
+        return len(self.one_qubit)
+
+    @property
+    def gate_noise(self) -> bool:
+        """Whether any channel acts after gates (or after the preparation), else only the readout confusion."""
+        identity = tuple(tuple(float(i == j) for j in range(4)) for i in range(4))
+        return any(v for rows in (self.one_qubit, self.preparation, *self.two_qubit) for row in rows for v in row) or \
+            any(t != identity for layer in self.between for pair in layer for t in pair)
+
+    @property
+    def is_zero(self) -> bool:
+        return not self.gate_noise and not any(v for row in self.readout for v in row)
+
 
 # ----------------------------------------------------------------------------- Kraus operators
 
@@ -208,6 +347,15 @@ def confusion(model: NoiseModel) -> torch.Tensor:
     return torch.tensor([[1 - p01, p10], [p01, 1 - p10]], dtype=torch.float64)
 
 
+def _readout_pairs(model, n: int) -> list[tuple[float, float]]:
+    """(p01, p10) of every wire, for either model type (a LocalNoiseModel's must have n wires)."""
+    if isinstance(model, LocalNoiseModel):
+        if model.n_qubits != n:
+            raise ValueError(f"the noise model has {model.n_qubits} wires, the circuit {n}")
+        return list(model.readout)
+    return [model.readout] * n
+
+
 # ----------------------------------------------------------------------------- superoperators
 # Interleaved layout: a qubit's digit is 2 r + c (row bit r, column bit c of rho); for two qubits
 # (a, b) the 16-index is 4 (2 r_a + c_a) + (2 r_b + c_b). S[out, in]: vec(rho') = S vec(rho).
@@ -237,9 +385,9 @@ _CNOT = [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 0, 1], [0, 0, 1, 0]]
 
 
 class _Channels:
-    """The rule's constant superoperators for one model, dtype and device."""
+    """The rule's constant superoperators for one (local) model, dtype and device."""
 
-    def __init__(self, model: NoiseModel, cdtype: torch.dtype, device):
+    def __init__(self, model: "LocalNoiseModel", cdtype: torch.dtype, device):
         c = torch.complex128
 
         def one(kraus_lists):
@@ -248,19 +396,51 @@ class _Channels:
                 s = _kraus_superop_1q(kraus) @ s
             return s
 
-        damping = [k for k in (amplitude_damping_kraus(model.amplitude_damping) if model.amplitude_damping else None,
-                               phase_damping_kraus(model.phase_damping) if model.phase_damping else None) if k]
-        after_1q = ([depolarizing_kraus(model.depolarizing_1q)] if model.depolarizing_1q else []) + damping
-        self.after_1q = one(after_1q)  # [4, 4]: after every 1-qubit gate
-        d = one(damping)
-        two = _kraus_superop_2q([torch.tensor(_CNOT, dtype=c)])
-        if model.depolarizing_2q:
-            two = _kraus_superop_2q(depolarizing_2q_kraus(model.depolarizing_2q)) @ two
-        self.cnot = torch.kron(d, d) @ two  # [16, 16]: CNOT(a, b) and its channels, a's digit first
-        self.after_1q, self.cnot = self.after_1q.to(cdtype).to(device), self.cnot.to(cdtype).to(device)
+        def damping(gamma, lam):
+            return [k for k in (amplitude_damping_kraus(gamma) if gamma else None,
+                                phase_damping_kraus(lam) if lam else None) if k]
+
+        def after(p1, gamma, lam):  # DepolarizingChannel(p1), AmplitudeDamping(gamma), PhaseDamping(lambda)
+            return one(([depolarizing_kraus(p1)] if p1 else []) + damping(gamma, lam))
+
+        cnot = _kraus_superop_2q([torch.tensor(_CNOT, dtype=c)])
+
+        def framed(s, u):  # the channel s in the frame u: u s u^dagger
+            if u is None:
+                return s
+            su = _unitary_superop(torch.tensor(u, dtype=c))
+            return su @ s @ su.conj().transpose(0, 1)
+
+        paulis = torch.stack([_pauli(a, c) for a in "IXYZ"])  # [4, 2, 2]
+        to_vec = paulis.permute(1, 2, 0).reshape(4, 4) / 2  # [2 r + c, i] = P_i[r, c] / 2
+        from_vec = paulis.conj().reshape(4, 4)  # [i, 2 r + c] = conj P_i[r, c]: c_i = Tr(P_i rho)
+
+        def transfer(t):  # a Pauli transfer matrix as a superoperator on vec(rho) (digit 2 r + c)
+            return to_vec @ torch.tensor(t, dtype=c) @ from_vec
+
+        def after_cnot(row, frame, then):
+            p2, p1_a, gamma_a, lam_a, p1_b, gamma_b, lam_b = row
+            two = _kraus_superop_2q(depolarizing_2q_kraus(p2)) @ cnot if p2 else cnot
+            u_a, u_b = frame if frame is not None else (None, None)
+            a, b = framed(after(p1_a, gamma_a, lam_a), u_a), framed(after(p1_b, gamma_b, lam_b), u_b)
+            if then is not None:
+                a, b = transfer(then[0]) @ a, transfer(then[1]) @ b
+            return torch.kron(a, b) @ two
+
+        def put(t):
+            return t.to(cdtype).to(device)
+
+        self.after_1q = put(torch.stack([after(*row) for row in model.one_qubit]))  # [n, 4, 4]: after a wire's 1q gates
+        # [LAYERS, n, 16, 16]: CNOT(q, q+1 mod n) of each layer with its channels, a's digit first
+        frames = model.frames or ((None,) * model.n_qubits,) * fused.LAYERS
+        between = model.between or ((None,) * model.n_qubits,) * fused.LAYERS
+        self.cnot = put(torch.stack([torch.stack([after_cnot(row, f, b) for row, f, b in zip(layer, fl, bl)])
+                                     for layer, fl, bl in zip(model.two_qubit, frames, between)]))
+        prep = model.preparation
+        self.prep = put(torch.stack([after(*row) for row in prep])) if prep and any(v for r in prep for v in r) else None
 
 
-_CHANNELS: dict = {}  # (model, complex dtype, device) -> _Channels
+_CHANNELS: dict = {}  # (local model, complex dtype, device) -> _Channels
 
 
 def _ry_superop(theta: torch.Tensor, cdtype) -> torch.Tensor:
@@ -367,12 +547,14 @@ def _chunk(n: int, cdtype: torch.dtype) -> int:
     return max(1, (2 << 20) // (item * 4 ** n))
 
 
-def noisy_populations(kind: str, inputs: torch.Tensor, weights: torch.Tensor, model: NoiseModel) -> torch.Tensor:
+def noisy_populations(kind: str, inputs: torch.Tensor, weights: torch.Tensor,
+                      model: "NoiseModel | LocalNoiseModel") -> torch.Tensor:
     """The noisy final state's diagonal [B, 2^n] (before readout), from the density matrix; differentiable."""
     n = _check(kind, inputs, weights)
     real = inputs.dtype if inputs.dtype in (torch.float32, torch.float64) else torch.float64
     cdtype = torch.complex128 if real == torch.float64 else torch.complex64
     device = inputs.device
+    model = _local(model, n)
     key = (model, cdtype, str(device))
     ch = _CHANNELS.get(key)
     if ch is None:
@@ -380,25 +562,27 @@ def noisy_populations(kind: str, inputs: torch.Tensor, weights: torch.Tensor, mo
             _CHANNELS.clear()
         ch = _CHANNELS[key] = _Channels(model, cdtype, device)
     w = weights.to(real)
-    n1 = ch.after_1q
+    n1 = ch.after_1q  # [n, 4, 4]: each wire's channels after a 1-qubit gate
     ry = n1 @ _ry_superop(w[:, :, 0], cdtype)  # [2, n, 4, 4]: RY and its channels, per layer and qubit
     rz = n1 @ _rz_superop(w[:, :, 1], cdtype)
     layer1 = rz[0] @ ry[0]  # [n, 4, 4]
+    if kind == "amplitude" and ch.prep is not None:
+        layer1 = layer1 @ ch.prep  # the preparation's channels before layer 1's gates
     eye = torch.eye(4, dtype=cdtype, device=device)
-    g = ch.cnot
+    g, g_tail = ch.cnot[0], ch.cnot[1]  # [n, 16, 16]: the first ring's CNOTs (full rho), the second's (populations)
     # the ring CNOT(q, q+1), CNOT(n-1, 0) with the single-qubit layers folded in (see the docstring)
     ring = []
     for q in range(n - 1):
-        f = g
+        f = g[q]
         if kind == "amplitude":  # layer 1's RY RZ on qubit q+1 (and q = 0) before its first CNOT
             f = f @ (torch.kron(layer1[0], layer1[1]) if q == 0 else torch.kron(eye, layer1[q + 1]))
         if q >= 1:  # layer 2's RY on qubit q after its last CNOT
             f = torch.kron(ry[1, q], eye) @ f
         ring.append(f)
-    ring.append(torch.kron(ry[1, n - 1], ry[1, 0]) @ g)  # CNOT(n-1, 0), then layer 2's RY on both
+    ring.append(torch.kron(ry[1, n - 1], ry[1, 0]) @ g[n - 1])  # CNOT(n-1, 0), then layer 2's RY on both
     # the tail on populations: layer 2's RZ channels, the second ring with its channels
-    t1 = _population_transfer(n1, 1).to(real)  # RZ itself leaves populations as they are
-    t2 = _population_transfer(g, 2).to(real)
+    t1 = [_population_transfer(n1[q], 1).to(real) for q in range(n)]  # RZ itself leaves populations as they are
+    t2 = [_population_transfer(g_tail[q], 2).to(real) for q in range(n)]
     order_after = list(range(1, n)) + [0]
     diag = _diagonal_index(order_after, n).to(device)
     outs = []
@@ -410,6 +594,8 @@ def noisy_populations(kind: str, inputs: torch.Tensor, weights: torch.Tensor, mo
             e0 = torch.zeros(4, dtype=cdtype, device=device)
             e0[0] = 1
             emb = n1 @ _ry_superop(x.to(real), cdtype)  # [b, n, 4, 4]: embedding RY and its channels
+            if ch.prep is not None:
+                emb = ch.prep @ emb
             v = (layer1 @ (emb @ e0[:, None]))[..., 0]  # [b, n, 4]: each qubit's rho after layer 1's 1q gates
             rho = v[:, 0]
             for q in range(1, n):
@@ -425,32 +611,45 @@ def noisy_populations(kind: str, inputs: torch.Tensor, weights: torch.Tensor, mo
         rho = _apply(rho, ring[n - 1], n - 2, n, 2)
         p = rho[:, diag].real
         for q in range(n):
-            p = _apply_populations(p, t1, (q,), n)
+            p = _apply_populations(p, t1[q], (q,), n)
         for q in range(n):
-            p = _apply_populations(p, t2, (q, (q + 1) % n), n)
+            p = _apply_populations(p, t2[q], (q, (q + 1) % n), n)
         outs.append(p)
     if not outs:
         return torch.zeros(0, 2 ** n, dtype=real, device=device)
     return torch.cat(outs)
 
 
-def readout_populations(p: torch.Tensor, model: NoiseModel) -> torch.Tensor:
-    """The readout confusion on every qubit of populations p [B, 2^n]."""
-    if model.readout == (0.0, 0.0):
-        return p
+def _local(model, n: int) -> "LocalNoiseModel":
+    """Either model type as a LocalNoiseModel on n wires."""
+    if isinstance(model, NoiseModel):
+        return model.local(n)
+    if model.n_qubits != n:
+        raise ValueError(f"the noise model has {model.n_qubits} wires, the circuit {n}")
+    return model
+
+
+def readout_populations(p: torch.Tensor, model: "NoiseModel | LocalNoiseModel") -> torch.Tensor:
+    """The readout confusion on every qubit of populations p [B, 2^n] (each wire its own, for a LocalNoiseModel)."""
     n = p.shape[1].bit_length() - 1
-    m = confusion(model).to(dtype=p.dtype, device=p.device)
-    for q in range(n):
-        p = _apply_populations(p, m, (q,), n)
+    for q, (p01, p10) in enumerate(_readout_pairs(model, n)):
+        if (p01, p10) != (0.0, 0.0):
+            m = torch.tensor([[1 - p01, p10], [p01, 1 - p10]], dtype=p.dtype, device=p.device)
+            p = _apply_populations(p, m, (q,), n)
     return p
 
 
-def readout_expectations(z: torch.Tensor, model: NoiseModel) -> torch.Tensor:
+def readout_expectations(z: torch.Tensor, model: "NoiseModel | LocalNoiseModel") -> torch.Tensor:
     """<Z> read through the confusion: (1 - p01 - p10) <Z> + (p10 - p01), per qubit."""
-    p01, p10 = model.readout
-    if (p01, p10) == (0.0, 0.0):
+    if isinstance(model, NoiseModel):
+        p01, p10 = model.readout
+        if (p01, p10) == (0.0, 0.0):
+            return z
+        return (1 - p01 - p10) * z + (p10 - p01)
+    pairs = torch.tensor(_readout_pairs(model, z.shape[-1]), dtype=z.dtype, device=z.device)
+    if not bool(pairs.any()):
         return z
-    return (1 - p01 - p10) * z + (p10 - p01)
+    return (1 - pairs[:, 0] - pairs[:, 1]) * z + (pairs[:, 1] - pairs[:, 0])
 
 
 def _signs(n: int, like: torch.Tensor) -> torch.Tensor:
@@ -541,8 +740,8 @@ def expectations(kind: str, inputs: torch.Tensor, weights: torch.Tensor, shots: 
     Shot estimates are seeded by ``generator`` or ``seed`` and carry no gradient; the exact noisy path is
     differentiable."""
     n = _check(kind, inputs, weights)
-    if noise is not None and not isinstance(noise, NoiseModel):
-        raise ValueError(f"noise must be a NoiseModel or None, got {type(noise).__name__}")
+    if noise is not None and not isinstance(noise, (NoiseModel, LocalNoiseModel)):
+        raise ValueError(f"noise must be a NoiseModel, a LocalNoiseModel or None, got {type(noise).__name__}")
     noise = noise or NoiseModel()
     if shots is None:
         if noise.is_zero:

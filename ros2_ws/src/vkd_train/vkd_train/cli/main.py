@@ -255,9 +255,31 @@ def build_parser() -> argparse.ArgumentParser:
                    help="samples per head on default.mixed (seconds each; default 1); default.qubit with shots runs 10x as many")
     q.add_argument("--noise", default="depol=1e-3,depol2=1e-2,amp=1e-3,phase=2e-3,readout=0.02/0.03",
                    help="noise model, KEY=VALUE,...: depol, depol2, amp, phase, readout (P or P01/P10)")
+    q.add_argument("--device-model", default="FakeTorino", metavar="NAME",
+                   help="device row: an IBM fake backend (qiskit_ibm_runtime.fake_provider), fast route vs qiskit-aer "
+                        "(default FakeTorino; none: no device row)")
+    q.add_argument("--device-shots", type=POSITIVE_INT, default=4096, help="device row: shots per sample (default 4096)")
+    q.add_argument("--device-heads", nargs="+", choices=("angle", "amplitude"), default=["angle"],
+                   help="device row: heads (default angle; amplitude's aer reference takes minutes)")
     _seed(q)
     _json(q)
     q.set_defaults(func=_target("vkd_train.bench.noise:run"))
+
+    p = sub.add_parser("resources", help="what a QPU would cost: a VQC head transpiled to an IBM device model",
+                       description="Transpile a VQC head's circuit (a generic sample) to an IBM fake backend's calibration "
+                       "snapshot: depth, 2-qubit gates, SWAPs (the amplitude head's state preparation included), duration "
+                       "from the calibration, and the wall time per action at N shots with the repetition delay, "
+                       "against CartPole's 50 Hz and Acrobot's 5 Hz.")
+    p.add_argument("--head", choices=("angle", "amplitude"), required=True, help="VQC head")
+    p.add_argument("--device-model", default="FakeTorino", metavar="NAME",
+                   help="IBM fake backend from qiskit_ibm_runtime.fake_provider, e.g. FakeTorino (default), FakeFez")
+    p.add_argument("--shots", type=POSITIVE_INT, default=1024, help="shots per action (default 1024)")
+    p.add_argument("--optimization-level", type=int, choices=(0, 1, 2, 3), default=1,
+                   help="Qiskit transpiler optimization level (default 1: in qiskit 2.3.0 levels 2 and 3 re-synthesise "
+                        "these circuits inexactly, docs/hardware.md)")
+    p.add_argument("--seed", type=COUNT, default=0, help="seed of the sample and of the transpiler (seed_transpiler; default 0)")
+    _json(p)
+    p.set_defaults(func=_target("vkd_train.bench.resources:run"))
 
     p = sub.add_parser("demo", help="the whole pipeline at small scale (what `make demo` runs)")
     _seed(p)

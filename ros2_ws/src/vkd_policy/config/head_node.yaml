@@ -11,6 +11,10 @@ head_node:
     heads_dir: ""              # <heads_dir>/<env>_seed0_<head>.pt or <heads_dir>/<head>/best.pt; empty: models/heads
     backend: fused             # fused | default.qubit | lightning.qubit
     device: cpu                # cpu | cuda
+    shots: 0                   # VQC heads: <Z> from this many joint samples per frame; 0: exact (changeable)
+    noise: ""                  # VQC heads: e.g. "depol=1e-3,depol2=1e-2,readout=0.02"; empty: none (changeable)
+    device_model: ""           # VQC heads: an IBM fake backend, e.g. FakeTorino; empty: none (changeable)
+    readout_seed: 0            # seed of the shot sampler and the device model's transpilation
     threads: 1                 # torch CPU threads (read-only)
     input: stacked             # stacked | frames (read-only)
     image_topic: vkd/image     # frames input: the camera topic (read-only)

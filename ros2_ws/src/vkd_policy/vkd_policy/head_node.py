@@ -80,6 +80,7 @@ from vkd_env.spin import (ManagedNode, check_parameter_names, declare_checked, o
 from vkd_env.topics import (ACTION_QOS, ACTION_TOPIC, COMPRESSED_SUFFIX, IMAGE_TOPIC, OBS_SUB_QOS, OBS_TOPIC,
                             image_to_observation, stamp_to_ns)
 from vkd_policy import paths
+from vkd_policy.readout import check_readout, configure_readout
 
 HEADS = ("teacher", "d512", "d16", "d8", "angle", "amplitude")
 BACKENDS = ("fused", "default.qubit", "lightning.qubit")
@@ -88,7 +89,8 @@ INPUTS = ("stacked", "frames")
 TRANSPORTS = ("any", "raw", "compressed")
 CHOICES = {"head": HEADS, "backend": BACKENDS, "device": DEVICES, "env": paths.ENV_NAMES, "input": INPUTS,
            "image_transport": TRANSPORTS}
-RELOAD = ("head", "env", "teacher_checkpoint", "head_checkpoint", "heads_dir", "backend", "device")
+RELOAD = ("head", "env", "teacher_checkpoint", "head_checkpoint", "heads_dir", "backend", "device", "shots", "noise",
+          "device_model", "readout_seed")
 # (name, default, description, limits, read_only)
 PARAMETERS = (
     ("head", "angle", "which head serves actions", dict(choices=HEADS), False),
@@ -100,6 +102,14 @@ PARAMETERS = (
      "setting `head` alone switches heads; empty: the shipped models/heads", {}, False),
     ("backend", "fused", "VQC simulator", dict(choices=BACKENDS), False),
     ("device", "cpu", "torch device", dict(choices=DEVICES), False),
+    ("shots", 0, "VQC heads: each <Z> from this many joint samples per frame, as hardware measures (0: exact)",
+     dict(low=0, high=1_000_000), False),
+    ("noise", "", "VQC heads: a noise model KEY=VALUE,... (depol, depol2, amp, phase, readout; '': none), "
+     "simulated exactly (vkd_policy.noise)", {}, False),
+    ("device_model", "", "VQC heads: an IBM fake backend (e.g. FakeTorino) whose calibration gives the noise "
+     "(the fast route, docs/hardware.md; '': none)", {}, False),
+    ("readout_seed", 0, "seed of the shot sampler and of the device model's transpilation", dict(low=0, high=2**31 - 1),
+     False),
     ("threads", 1, "torch CPU threads (the env runs beside it)", dict(low=1, high=256), True),
     ("input", "stacked", "stacked: 8UC4 observations on vkd/observation; frames: single camera frames on image_topic",
      dict(choices=INPUTS), True),
@@ -165,6 +175,7 @@ def build_policy(cfg: dict):
                              expect_head=head, expect_actions=n_actions)
     if policy.metadata["env_id"] != ENV_IDS[env]:
         raise VkdError(f"the checkpoint is for {policy.metadata['env_id']}, not {ENV_IDS[env]}", f"set env or use a {env} checkpoint")
+    policy.readout = configure_readout(policy.head, cfg["shots"], cfg["noise"], cfg["device_model"], cfg["readout_seed"])
     return policy
 
 
@@ -269,6 +280,7 @@ class HeadNode(ManagedNode):
         for name, default, description, limits, read_only in PARAMETERS:  # a bad value: VkdError naming it
             declare_checked(self, name, default, description, read_only=read_only, **limits)
         check_parameter_names(self)
+        check_readout(*(self.get_parameter(k).value for k in ("shots", "noise", "device_model")))  # refused at start
         self.input = str(self.get_parameter("input").value)
         self.stack_timeout_s = float(self.get_parameter("stack_timeout_s").value)
         self.policy = None
@@ -336,7 +348,8 @@ class HeadNode(ManagedNode):
             self.policy, self.problem = None, _reason(error)
             return self.problem
         self.policy, self.problem, self.stream = policy, "", None
-        self.get_logger().info(f"configured head {cfg['head']} ({cfg['env']}, backend {cfg['backend']}, {cfg['device']})")
+        self.get_logger().info(f"configured head {cfg['head']} ({cfg['env']}, backend {cfg['backend']}, {cfg['device']}; "
+                               f"read-out {policy.readout})")
         return None
 
     def _free(self) -> None:
@@ -406,7 +419,8 @@ class HeadNode(ManagedNode):
             return SetParametersResult(successful=True)
         self.policy, self.problem = policy, ""
         self.counts["swaps"] += 1
-        self.get_logger().info(f"now serving head {cfg['head']} (backend {cfg['backend']}, {cfg['device']})"
+        self.get_logger().info(f"now serving head {cfg['head']} (backend {cfg['backend']}, {cfg['device']}; "
+                               f"read-out {policy.readout})"
                                + ("" if state == "active" else f"; {state}: answers once active"))
         return SetParametersResult(successful=True)
 
@@ -546,6 +560,8 @@ class HeadNode(ManagedNode):
         state = self.state
         values = {"state": state, "head": str(self.get_parameter("head").value),
                   "backend": str(self.get_parameter("backend").value),
+                  "readout": getattr(self.policy, "readout", "exact") if self.policy is not None else "none loaded",
+                  **{k: str(self.get_parameter(k).value) for k in ("shots", "noise", "device_model")},
                   **{k: str(v) for k, v in self.counts.items()},
                   **{f"malformed_{k}": str(v) for k, v in self.malformed_kinds.items()}}
         if self.input == "frames":

@@ -185,7 +185,13 @@ def test_sigkill_then_repair_keeps_all_but_the_last_block(procs, teacher, tmp_pa
     from rosbags.highlevel import AnyReader
 
     with AnyReader([out], default_typestore=bf.typestore()) as r:
-        assert sum(1 for _ in r.messages()) >= 4 * len(data)
+        counts = {}
+        for conn, _, _ in r.messages():
+            counts[conn.topic] = counts.get(conn.topic, 0) + 1
+    # every step the reader returns has its features, teacher output and transition (counted per topic: a
+    # total would let the frame topic hide a lost block); observations and frames are written together
+    assert min(counts.get(t, 0) for t in (bf.FEATURES, bf.ACTION, bf.TRANSITION)) >= len(data), counts
+    assert counts.get(bf.OBS, 0) == counts.get(bf.FRAME, 0) > 0, counts
     info = subprocess.run([VKD, "bag", "info", str(out), "--json"], capture_output=True, text=True, timeout=60)
     assert json.loads(info.stdout)["provenance"]["teacher"] == str(teacher)
 

@@ -85,7 +85,7 @@ def test_namespace_forms(text, want):
     assert namespace_args(text) == ([] if want == "/" else ["-r", f"__ns:={want}"])
 
 
-@pytest.mark.parametrize("bad", ["1robot", "/a b", "/a/-x", "/a//b/c d", "/__x"])
+@pytest.mark.parametrize("bad", ["1robot", "/a b", "/a/-x", "/a//b", "//", "/__x"])
 def test_bad_namespace_is_a_clear_error(bad):
     from vkd_env.errors import VkdError
 
@@ -121,3 +121,63 @@ def test_vkd_launch_runs_a_robot_in_its_namespace_on_the_shells_domain_until_ctr
     log = procs.log(proc)
     assert "vkd launch: stopped after" in log and "Traceback" not in log, log
     assert "/r1/vkd/observation -> /r1/head_node -> /r1/vkd/action" in log
+
+
+BAD_REMAPS = ["__ns:=/a//b", "__ns:=a", "__ns:=/1a", "__ns:=/a/", "__node:=bad-name", "vkd/action:=/a b"]
+
+
+@pytest.mark.ros
+@pytest.mark.parametrize("node", ["head_node", "env_node"])
+@pytest.mark.parametrize("remap", BAD_REMAPS)
+def test_a_bad_remap_is_refused_in_one_line_with_exit_code_2(node, remap):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    package = "vkd_policy" if node == "head_node" else "vkd_env"
+    done = subprocess.run([str(Path(sys.executable).parent / "ros2"), "run", package, node, "--ros-args", "-r", remap],
+                          capture_output=True, text=True, timeout=120)
+    out = done.stdout + done.stderr
+    assert done.returncode == 2 and "Traceback" not in out, out
+    assert [line for line in done.stderr.splitlines() if line.startswith(f"{node}: error: ")], out
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_one_topic_remapped_on_both_nodes_still_drives_the_loop(procs):
+    """``-r vkd/action:=cmd/act`` on env_node and head_node (in a namespace): the answers flow on
+    /rm/cmd/act, none on /rm/vkd/action, and the env steps."""
+    import shutil
+
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
+    from rclpy.node import Node
+
+    from conftest import wait_for
+
+    ros2 = shutil.which("ros2")
+    remap = ["-r", "__ns:=/rm", "-r", "vkd/action:=cmd/act"]
+    env = procs.start([ros2, "run", "vkd_env", "env_node", "--ros-args", *remap, "-p", "env:=acrobot"])
+    head = procs.start([ros2, "run", "vkd_policy", "head_node", "--ros-args", *remap, "-p", "head:=d8",
+                        "-p", "env:=acrobot"])
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    node = Node("remap_probe", context=context)
+    steps: list[int] = []
+    node.create_subscription(DiagnosticArray, "/diagnostics", lambda m: steps.extend(
+        int(kv.value) for s in m.status if s.name == "rm/vkd/env_node" for kv in s.values if kv.key == "steps"), 10)
+    executor = rclpy.executors.SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    try:
+        def stepped():
+            executor.spin_once(timeout_sec=0.1)
+            return len(steps) >= 2 and steps[-1] > max(steps[0], 20)  # the first report may come before any step
+        try:
+            wait_for(stepped, 120, what="the remapped loop to step")
+        except AssertionError as error:
+            raise AssertionError(f"{error}; steps seen {steps[-3:]}\n{procs.log(env)[-1500:]}\n{procs.log(head)[-1500:]}")
+        assert node.count_publishers("/rm/cmd/act") == 1 and node.count_publishers("/rm/vkd/action") == 0
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.shutdown(context=context)

@@ -242,9 +242,17 @@ def run_node(name: str, make: Callable, args: list[str] | None = None, serve: Ca
         print(f"{name}: error: {one_line(error)}", file=sys.stderr)
         ignore_stop_signals()
         return 2
+    from rclpy.exceptions import NameValidationException
+    from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+
     node = None
     try:
-        node = make()
+        try:
+            node = make()
+        except (NameValidationException, _rclpy.RCLError) as error:  # e.g. -r __ns:=/a/ or -r __node:=1x
+            raise VkdError(f"the node cannot be created with these ROS arguments: {_rcl_reason(error)}",
+                           "remap with -r __ns:=/robot1 (a namespace: /name/name), -r __node:=name "
+                           "(letters, digits and _, not starting with a digit)") from None
         check_parameter_names(node)  # for a node that does not check right after declaring (once only)
     except VkdError as error:
         print(f"{name}: error: {one_line(error)}", file=sys.stderr)
@@ -393,7 +401,7 @@ def _init_rcl(init: Callable[[], None]) -> None:
         failure = None
         try:
             init()
-        except _rclpy.RCLError as error:
+        except (_rclpy.RCLError, _rclpy.UnknownROSArgsError) as error:
             failure = error
         finally:
             sys.stderr.flush()
@@ -403,12 +411,26 @@ def _init_rcl(init: Callable[[], None]) -> None:
         written = held.read()
     match = _RCL_PARAMS_ERROR.search(str(failure)) if failure is not None else None
     if match is None:
+        if isinstance(failure, _rclpy.UnknownROSArgsError):
+            raise VkdError(f"unknown ROS arguments {failure}",
+                           "after --ros-args pass -p name:=value, -r from:=to, --params-file FILE (quote values "
+                           "with spaces)")
+        if failure is not None and "remap rule" in str(failure):  # a bad -r (namespace, node name, topic)
+            raise VkdError(f"the ROS arguments do not parse: {_rcl_reason(failure)}",
+                           "remap with -r __ns:=/robot1 (a namespace: /name/name), -r __node:=name, "
+                           "-r vkd/action:=other/name (letters, digits, _ and /)")
         os.write(2, written)
         if failure is not None:
             raise failure
         return
     raise VkdError(f"params file {match['file']}: {' '.join(match['why'].split())} (rcl could not read it)",
                    "a params file is YAML: <node name or /**>:, then ros__parameters:, then name: value lines")
+
+
+def _rcl_reason(error: Exception) -> str:
+    """rcl's complaint in one line, without its source locations (``, at ./src/...``)."""
+    text = " ".join(str(error).split())
+    return re.sub(r",? at \S+:\d+", "", text)[:300]
 
 
 def _wildcard(pattern: str) -> bool:

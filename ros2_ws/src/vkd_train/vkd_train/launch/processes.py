@@ -75,7 +75,7 @@ def check_namespace(text: str) -> str:
         VkdError: not a ROS namespace (tokens of letters, digits and ``_``, not starting with a digit).
     """
     ns = "/" + text.strip().strip("/") if text.strip().strip("/") else "/"
-    if ns != "/" and (not _NAMESPACE.match(ns) or "__" in ns):
+    if "//" in text or (ns != "/" and (not _NAMESPACE.match(ns) or "__" in ns)):
         raise VkdError(f"--namespace {text!r} is not a ROS namespace",
                        "pass e.g. --namespace /robot1 (letters, digits and _, separated by /, not starting with a digit)")
     return ns

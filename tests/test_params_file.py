@@ -232,6 +232,8 @@ BROKEN = {
     "outside": ("env_node:\n  seed: 3\n", "line 2: seed is outside ros__parameters"),
     "mixed_list": ("env_node:\n  ros__parameters:\n    seed: [1, \"a\"]\n", "line_num 3"),
     "top_level": ("- env_node\n", "line 1: expected a mapping"),
+    "empty_mapping": ("env_node:\n  ros__parameters:\n    env: {}\n", "line 3: parameter env: an empty mapping"),
+    "twice": ("env_node:\n  ros__parameters:\n    seed: 1\n    seed: 2\n", "line 4: parameter seed is set twice"),
 }
 
 

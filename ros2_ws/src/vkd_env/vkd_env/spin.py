@@ -348,6 +348,10 @@ def read_params_file(path: str) -> dict[str, dict[str, int]]:
     def parameters(mapping, prefix: str, into: dict[str, int]) -> None:
         for key, value in mapping.value:
             name = prefix + str(key.value)
+            if name in into:
+                raise bad(key, f"parameter {name} is set twice (also line {into[name]}): keep one")
+            if isinstance(value, yaml.MappingNode) and not value.value:
+                raise bad(value, f"parameter {name}: an empty mapping is not a value (write {name}: VALUE)")
             if isinstance(value, yaml.MappingNode):
                 parameters(value, name + ".", into)
             elif isinstance(value, yaml.SequenceNode) and any(not isinstance(v, yaml.ScalarNode) for v in value.value):

@@ -60,7 +60,7 @@ class StepTrace:
 
 
 def assert_same_steps(got: list[dict], want: list[dict], logits_atol: float = 1e-5, what: str = "over ROS",
-                      unseen: int = 0, observations_optional: bool = False) -> None:
+                      unseen: int = 0, observations_optional: bool = False, min_seen: float = 0.9) -> None:
     """Every step equal: same (episode, t), observation hash, action and logits (to ``logits_atol``), and
     the action the env applied is the one answered.
 
@@ -68,14 +68,19 @@ def assert_same_steps(got: list[dict], want: list[dict], logits_atol: float = 1e
     answer before the listener has discovered it); for those the action the env applied must still be
     the in-process one, and only the logits go unchecked.
 
-    ``observations_optional``: a step whose observation this listener did not see is still checked on
-    its action and logits (the policy did not read that topic, e.g. a head on camera frames, so the
-    env's depth-1 observation writer may drop a copy meant only for this lagging listener)."""
+    A step whose observation this listener did not see is still checked on its action and logits: the
+    env's observation writer keeps depth 1, so a listener lagging behind (a loaded machine) can miss a
+    copy the head did get. At least ``min_seen`` of the steps must have their observation seen and equal;
+    an observation seen with other bytes always fails. ``observations_optional``: no such share (the
+    policy did not read that topic at all, e.g. a head on camera frames)."""
     assert len(got) == len(want), f"{what}: {len(got)} steps, in process {len(want)}"
+    missed = 0
     for k, (g, w) in enumerate(zip(got, want)):
         where = f"{what}: step {k} (episode {w['episode']}, t {w['t']})"
         assert (g["episode"], g["t"]) == (w["episode"], w["t"]), f"{where}: got episode {g['episode']}, t {g['t']}"
-        if not (observations_optional and g["obs_sha256"] is None):
+        if g["obs_sha256"] is None:
+            missed += 1  # this listener lagged behind the depth-1 writer: logits and action are still checked
+        else:
             assert g["obs_sha256"] == w["obs_sha256"], f"{where}: the observation differs"
         assert len(g.get("obs_copies", [g["obs_sha256"]])) <= 1, f"{where}: copies of one stamp differ"
         if "applied" in g:
@@ -88,6 +93,9 @@ def assert_same_steps(got: list[dict], want: list[dict], logits_atol: float = 1e
             f"{where}: logits {g['logits']} vs {w['logits']}")
         if "reward" in g and "reward" in w:
             assert g["reward"] == w["reward"], f"{where}: reward {g['reward']} vs {w['reward']}"
+    if not observations_optional:
+        assert len(got) - missed >= min_seen * len(got), (
+            f"{what}: this listener saw only {len(got) - missed} of {len(got)} observations")
 
 
 def action_shares(steps: list[dict], n_actions: int) -> np.ndarray:

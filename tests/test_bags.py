@@ -64,7 +64,8 @@ def test_recorded_bag_is_rosbag2_v9_mcap_with_provenance_and_teacher_returns(rec
     from vkd_train.learn.evaluation import trace
 
     policy = load_policy(teacher)
-    assert_same_steps(bag_steps(recorded), trace(policy, "cartpole", 4, seed=3), what="recorded")
+    # a bag holds every observation: none may be missing
+    assert_same_steps(bag_steps(recorded), trace(policy, "cartpole", 4, seed=3), what="recorded", min_seen=1.0)
     # features and logits are the teacher's on the recorded observations
     from rosbags.highlevel import AnyReader
 

@@ -185,49 +185,42 @@ def _rows(value, rows: int | None, width: int, name: str) -> tuple:
     return tuple(out)
 
 
-def _frames(value, n: int) -> tuple:
-    """LAYERS x n pairs of 2 x 2 unitaries as nested tuples of complex, else a ValueError naming the entry."""
+def _layered_pairs(value, n: int, name: str, what: str, dtype, valid, shape: str) -> tuple:
+    """LAYERS x n pairs of matrices (``valid(m)`` each, cast to ``dtype``) as nested tuples, else a ValueError
+    naming the entry: what ``frames`` and ``between`` of :class:`LocalNoiseModel` hold."""
     if isinstance(value, (str, bytes)) or not hasattr(value, "__len__") or len(value) != fused.LAYERS:
-        raise ValueError(f"frames must have {fused.LAYERS} layers of {n} (U_a, U_b) pairs, got {value!r}")
+        raise ValueError(f"{name} must have {fused.LAYERS} layers of {n} {what} pairs, got {value!r}")
+    cast = complex if dtype is np.complex128 else float
     out = []
     for l, layer in enumerate(value):
         if not hasattr(layer, "__len__") or len(layer) != n:
-            raise ValueError(f"frames[{l}] must have {n} (U_a, U_b) pairs")
+            raise ValueError(f"{name}[{l}] must have {n} {what} pairs")
         row = []
         for k, pair in enumerate(layer):
             try:
-                us = [np.asarray(u, dtype=np.complex128) for u in pair]
+                ms = [np.asarray(m, dtype=dtype) for m in pair]
             except (TypeError, ValueError):
-                raise ValueError(f"frames[{l}][{k}] must be two 2 x 2 unitaries, got {pair!r}") from None
-            if len(us) != 2 or any(u.shape != (2, 2) or not np.allclose(u @ u.conj().T, np.eye(2), atol=1e-9)
-                                   for u in us):
-                raise ValueError(f"frames[{l}][{k}] must be two 2 x 2 unitaries, got {pair!r}")
-            row.append(tuple(tuple(tuple(complex(v) for v in r) for r in u) for u in us))
+                raise ValueError(f"{name}[{l}][{k}] must be two {shape}, got {pair!r}") from None
+            if len(ms) != 2 or not all(valid(m) for m in ms):
+                raise ValueError(f"{name}[{l}][{k}] must be two {shape}, got {pair!r}")
+            row.append(tuple(tuple(tuple(cast(v) for v in r) for r in m) for m in ms))
         out.append(tuple(row))
     return tuple(out)
+
+
+def _frames(value, n: int) -> tuple:
+    """LAYERS x n pairs of 2 x 2 unitaries as nested tuples of complex, else a ValueError naming the entry."""
+    return _layered_pairs(value, n, "frames", "(U_a, U_b)", np.complex128,
+                          lambda u: u.shape == (2, 2) and np.allclose(u @ u.conj().T, np.eye(2), atol=1e-9),
+                          "2 x 2 unitaries")
 
 
 def _transfers(value, n: int) -> tuple:
     """LAYERS x n pairs of 4 x 4 trace-preserving Pauli transfer matrices as nested tuples of floats."""
-    if isinstance(value, (str, bytes)) or not hasattr(value, "__len__") or len(value) != fused.LAYERS:
-        raise ValueError(f"between must have {fused.LAYERS} layers of {n} (T_a, T_b) pairs, got {value!r}")
-    out = []
-    for l, layer in enumerate(value):
-        if not hasattr(layer, "__len__") or len(layer) != n:
-            raise ValueError(f"between[{l}] must have {n} (T_a, T_b) pairs")
-        row = []
-        for k, pair in enumerate(layer):
-            try:
-                ts = [np.asarray(t, dtype=np.float64) for t in pair]
-            except (TypeError, ValueError):
-                raise ValueError(f"between[{l}][{k}] must be two 4 x 4 Pauli transfer matrices, got {pair!r}") from None
-            if len(ts) != 2 or any(t.shape != (4, 4) or not np.allclose(t[0], [1, 0, 0, 0], atol=1e-12)
-                                   or not np.isfinite(t).all() for t in ts):
-                raise ValueError(f"between[{l}][{k}] must be two 4 x 4 trace-preserving Pauli transfer matrices "
-                                 f"(first row 1, 0, 0, 0), got {pair!r}")
-            row.append(tuple(tuple(tuple(float(v) for v in r) for r in t) for t in ts))
-        out.append(tuple(row))
-    return tuple(out)
+    return _layered_pairs(value, n, "between", "(T_a, T_b)", np.float64,
+                          lambda t: t.shape == (4, 4) and np.allclose(t[0], [1, 0, 0, 0], atol=1e-12)
+                          and bool(np.isfinite(t).all()),
+                          "4 x 4 trace-preserving Pauli transfer matrices (first row 1, 0, 0, 0)")
 
 
 @dataclass(frozen=True)

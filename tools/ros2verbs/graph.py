@@ -69,6 +69,24 @@ def is_hidden(name: str) -> bool:
     return any(part.startswith(HIDDEN_PREFIX) for part in name.split("/"))
 
 
+def listed(pairs, include_hidden: bool) -> list[tuple[str, list[str]]]:
+    """A graph listing (``get_topic_names_and_types()``, ``get_service_names_and_types()``), sorted, with
+    hidden names left out unless asked for."""
+    return sorted((n, t) for n, t in pairs if include_hidden or not is_hidden(n))
+
+
+def print_listed(rows, show_types: bool) -> None:
+    """One name a line, as ros2cli's ``list`` verbs print them (``-t``: ``name [type, ...]``)."""
+    for name, types in rows:
+        print(f"{name} [{', '.join(types)}]" if show_types else name)
+
+
+def add_node_listing_arguments(parser) -> None:
+    """``-a`` and ``-c`` of ``ros2 node list`` and ``ros2 lifecycle nodes``."""
+    parser.add_argument("-a", "--all", action="store_true", help="Display all nodes even hidden ones")
+    parser.add_argument("-c", "--count-nodes", action="store_true", help="Only display the number of nodes discovered")
+
+
 def resolve_name(name: str, what: str = "topic") -> str:
     """``vkd/action`` -> ``/vkd/action``: relative names resolve in the root namespace, as in ros2cli."""
     from rclpy.expand_topic_name import expand_topic_name

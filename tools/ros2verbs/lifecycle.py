@@ -6,9 +6,10 @@ first: one the current state does not allow is refused with the state and what i
 """
 from __future__ import annotations
 
+import argparse
 import sys
 
-from .graph import CliError, Session, absolute_node_name
+from .graph import CliError, Session, absolute_node_name, add_node_listing_arguments
 
 
 def add_parser(verbs, common) -> None:
@@ -16,40 +17,36 @@ def add_parser(verbs, common) -> None:
                          description="Query and change the state of managed (lifecycle) nodes.")
     sub = p.add_subparsers(dest="subverb", metavar="SUBVERB")
     p.set_defaults(func=lambda _args: p.print_help() or 0)
-    timeout = dict(type=float, default=10.0, metavar="N",
-                   help="Seconds to wait for the node's lifecycle services (default: %(default)s)")
+    # what get, set and list share: which nodes count, and how long to wait for their services
+    target = argparse.ArgumentParser(add_help=False)
+    target.add_argument("--include-hidden-nodes", action="store_true", help="Consider hidden nodes as well")
+    target.add_argument("--timeout", type=float, default=10.0, metavar="N",
+                        help="Seconds to wait for the node's lifecycle services (default: %(default)s)")
 
     q = sub.add_parser("nodes", parents=[common], help="Output a list of nodes with lifecycle",
                        description="List the nodes that serve lifecycle_msgs/srv/GetState on <node>/get_state.")
-    q.add_argument("-a", "--all", action="store_true", help="Display all nodes even hidden ones")
-    q.add_argument("-c", "--count-nodes", action="store_true", help="Only display the number of nodes discovered")
+    add_node_listing_arguments(q)
     q.set_defaults(func=lifecycle_nodes)
 
-    q = sub.add_parser("get", parents=[common], help="Get lifecycle state for one or more nodes",
+    q = sub.add_parser("get", parents=[common, target], help="Get lifecycle state for one or more nodes",
                        description="Print a managed node's current state as 'label [id]', e.g. 'unconfigured [1]'. "
                                    "Without a node: every managed node's, one per line.")
     q.add_argument("node_name", nargs="?", help="Name of the ROS node (default: all managed nodes)")
-    q.add_argument("--include-hidden-nodes", action="store_true", help="Consider hidden nodes as well")
-    q.add_argument("--timeout", **timeout)
     q.set_defaults(func=lifecycle_get)
 
-    q = sub.add_parser("set", parents=[common], help="Trigger lifecycle state transition",
+    q = sub.add_parser("set", parents=[common, target], help="Trigger lifecycle state transition",
                        description="Ask a managed node to make a transition (by label, e.g. 'configure', or id). "
                                    "A transition its current state does not allow is refused with the reason.")
     q.add_argument("node_name", help="Name of the ROS node")
     q.add_argument("transition", help="The lifecycle transition: configure, cleanup, activate, deactivate, "
                                       "shutdown, or its id")
-    q.add_argument("--include-hidden-nodes", action="store_true", help="Consider hidden nodes as well")
-    q.add_argument("--timeout", **timeout)
     q.set_defaults(func=lifecycle_set)
 
-    q = sub.add_parser("list", parents=[common], help="Output a list of available transitions",
+    q = sub.add_parser("list", parents=[common, target], help="Output a list of available transitions",
                        description="List the transitions available from the node's current state "
                                    "(-a: every transition of its state machine), with start and goal states.")
     q.add_argument("node_name", help="Name of the ROS node")
     q.add_argument("-a", "--all", action="store_true", help="Display all existing transitions")
-    q.add_argument("--include-hidden-nodes", action="store_true", help="Consider hidden nodes as well")
-    q.add_argument("--timeout", **timeout)
     q.set_defaults(func=lifecycle_list)
 
 

@@ -3,7 +3,8 @@ from __future__ import annotations
 
 import sys
 
-from .graph import CliError, Session, absolute_node_name, is_hidden, split_node_name
+from .graph import (CliError, Session, absolute_node_name, add_node_listing_arguments, is_hidden,
+                    split_node_name)
 
 
 def add_parser(verbs, common) -> None:
@@ -14,8 +15,7 @@ def add_parser(verbs, common) -> None:
 
     q = sub.add_parser("list", parents=[common], help="Output a list of available nodes",
                        description="List the full names of the running nodes, sorted.")
-    q.add_argument("-a", "--all", action="store_true", help="Display all nodes even hidden ones")
-    q.add_argument("-c", "--count-nodes", action="store_true", help="Only display the number of nodes discovered")
+    add_node_listing_arguments(q)
     q.set_defaults(func=node_list)
 
     q = sub.add_parser("info", parents=[common], help="Output information about a node",

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import time
 
-from .graph import CliError, Session, import_interface, is_hidden, resolve_name
+from .graph import CliError, Session, import_interface, listed, print_listed, resolve_name
 from .yamlmsg import is_message
 
 
@@ -44,12 +44,11 @@ def add_parser(verbs, common) -> None:
 def service_list(args) -> int:
     with Session() as s:
         s.settle(timeout=args.spin_time)
-        services = sorted((n, t) for n, t in s.node.get_service_names_and_types()
-                          if args.include_hidden_services or not is_hidden(n))
+        services = listed(s.node.get_service_names_and_types(), args.include_hidden_services)
     if args.count_services:
         print(len(services))
-    for name, types in [] if args.count_services else services:
-        print(f"{name} [{', '.join(types)}]" if args.show_types else name)
+    else:
+        print_listed(services, args.show_types)
     return 0
 
 

@@ -6,7 +6,8 @@ import sys
 import time
 from collections import deque
 
-from .graph import CliError, Session, import_interface, is_hidden, resolve_name, subscription_qos
+from .graph import (CliError, Session, import_interface, listed, print_listed, resolve_name,
+                    subscription_qos)
 from .yamlmsg import DEFAULT_TRUNCATE_LENGTH, is_message, to_yaml
 
 DEFAULT_WINDOW = 10000
@@ -98,8 +99,7 @@ def add_parser(verbs, common) -> None:
 def topic_list(args) -> int:
     with Session() as s:
         s.settle(timeout=args.spin_time)
-        topics = sorted((n, t) for n, t in s.node.get_topic_names_and_types()
-                        if args.include_hidden_topics or not is_hidden(n))
+        topics = listed(s.node.get_topic_names_and_types(), args.include_hidden_topics)
         if args.count_topics:
             print(len(topics))
         elif args.verbose:
@@ -112,8 +112,7 @@ def topic_list(args) -> int:
                         print(f" * {name} [{', '.join(types)}] {n} {who}{'s' if n > 1 else ''}")
                 print()
         else:
-            for name, types in topics:
-                print(f"{name} [{', '.join(types)}]" if args.show_types else name)
+            print_listed(topics, args.show_types)
     return 0
 
 

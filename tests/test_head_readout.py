@@ -102,16 +102,22 @@ def test_head_node_serves_shots_and_noise_as_set_and_keeps_the_old_setting_when_
         return subprocess.run([ROS2, "param", "set", "/head_node", name, value, "--timeout", "20"],
                               capture_output=True, text=True, timeout=60)
 
-    try:
-        stamp = iter(range(10_000, 20_000))
-        configure_readout(ref.head, 128, "", "", seed=7)
-        logits = []
-        for k, obs in enumerate(frames[:8]):  # the node's generator draws in this order too
-            a = client.ask(obs, next(stamp), timeout=60 if k == 0 else 20)
+    stamp = iter(range(10_000, 20_000))
+
+    def served(batch, what: str, first_timeout: float = 20.0) -> list:
+        """Each frame answered as ``ref`` (its read-out set alike) answers it, in order; ``ref``'s logits."""
+        wants = []
+        for k, obs in enumerate(batch):  # the node's sampler draws in this order too
+            a = client.ask(obs, next(stamp), timeout=first_timeout if k == 0 else 20)
             want = ref.logits(obs[None])[0]
-            np.testing.assert_allclose(a.axes, want, rtol=0, atol=1e-5, err_msg=f"frame {k} at 128 shots")
-            assert list(a.buttons) == [int(np.argmax(want))]
-            logits.append(want)
+            np.testing.assert_allclose(a.axes, want, rtol=0, atol=1e-5, err_msg=f"frame {k} with {what}")
+            assert list(a.buttons) == [int(np.argmax(want))], f"frame {k} with {what}"
+            wants.append(want)
+        return wants
+
+    try:
+        configure_readout(ref.head, 128, "", "", seed=7)
+        logits = served(frames[:8], "128 shots", first_timeout=60)
         exact = _policy().logits(np.stack(frames[:8]))
         assert not np.allclose(np.array(logits), exact, atol=1e-4)  # shots really were drawn
         client.spin_until(lambda: client.diagnostics.get("vkd/head_node", {}).get("readout") == "128 shots", 10,
@@ -119,21 +125,15 @@ def test_head_node_serves_shots_and_noise_as_set_and_keeps_the_old_setting_when_
         done = param_set("noise", "depol=1e-2,depol2=2e-2,readout=0.03")
         assert done.returncode == 0, done.stdout + done.stderr
         configure_readout(ref.head, 128, "depol=1e-2,depol2=2e-2,readout=0.03", "", seed=7)
-        for obs in frames[8:14]:
-            a = client.ask(obs, next(stamp))
-            np.testing.assert_allclose(a.axes, ref.logits(obs[None])[0], rtol=0, atol=1e-5)
+        served(frames[8:14], "128 shots and noise")
         refused = param_set("noise", "depol=3")
         assert refused.returncode != 0 and "depol" in refused.stdout + refused.stderr, refused.stdout + refused.stderr
         assert "Traceback" not in refused.stdout + refused.stderr
-        for obs in frames[14:18]:  # the old read-out still serves, its generator where it was
-            a = client.ask(obs, next(stamp))
-            np.testing.assert_allclose(a.axes, ref.logits(obs[None])[0], rtol=0, atol=1e-5)
+        served(frames[14:18], "the old read-out after a refused set")  # its sampler where it was
         done = param_set("shots", "0")
         assert done.returncode == 0, done.stdout + done.stderr
         configure_readout(ref.head, 0, "depol=1e-2,depol2=2e-2,readout=0.03", "", seed=7)
-        for obs in frames[18:22]:
-            a = client.ask(obs, next(stamp))
-            np.testing.assert_allclose(a.axes, ref.logits(obs[None])[0], rtol=0, atol=1e-5)
+        served(frames[18:22], "noise, exact <Z>")
         assert node.poll() is None
         client.spin_until(lambda: client.diagnostics.get("vkd/head_node", {}).get("readout", "").startswith("noise"),
                           10, what="diagnostics naming the new read-out")

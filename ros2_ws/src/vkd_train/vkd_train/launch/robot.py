@@ -28,6 +28,7 @@ def _domain_of_shell() -> int:
 
 
 def run(args: argparse.Namespace) -> int:
+    from vkd_env.topics import ACTION_TOPIC, OBS_TOPIC
     from vkd_policy import paths
     from vkd_train.launch.ros_eval import RosLoop
 
@@ -54,9 +55,10 @@ def run(args: argparse.Namespace) -> int:
             signal.signal(sig, handler)
         raise
     loop.keep_logs = True
-    prefix = "" if namespace == "/" else namespace
-    print(f"vkd launch: {args.head} on {args.env} in {where}: {prefix}/vkd/observation -> {prefix}/head_node -> "
-          f"{prefix}/vkd/action; node logs in {loop.log_dir}", flush=True)
+    name = loop.node.resolve_topic_name  # the names the nodes really use, resolved as rcl resolves them
+    head = name("head_node")  # a node's name resolves like a topic's in its namespace
+    print(f"vkd launch: {args.head} on {args.env} in {where}: {name(OBS_TOPIC)} -> {head} -> {name(ACTION_TOPIC)}; "
+          f"node logs in {loop.log_dir}", flush=True)
     print("  Ctrl-C stops both nodes" + ("" if args.episodes == 0 else f"; ends after {args.episodes} episodes"),
           flush=True)
     shown = 0

@@ -91,6 +91,13 @@ def ignore_stop_signals() -> None:
         signal.signal(sig, signal.SIG_IGN)
 
 
+#: How to remap, for a bad ``-r`` rule or a node its remapped names cannot create.
+REMAP_FIX = ("remap with -r __ns:=/robot1 (a namespace: /name/name), -r __node:=name, -r vkd/action:=other/name "
+             "(names of letters, digits and _, not starting with a digit)")
+#: What a params file looks like, for every way one does not read.
+PARAMS_FILE_FIX = "a params file is YAML: <node name or /**>:, then ros__parameters:, then name: value lines"
+
+
 def status_name(namespace: str, name: str) -> str:
     """The ``/diagnostics`` status name of ``name`` published by a node in ``namespace``."""
     namespace = namespace.strip("/")
@@ -251,8 +258,7 @@ def run_node(name: str, make: Callable, args: list[str] | None = None, serve: Ca
             node = make()
         except (NameValidationException, _rclpy.RCLError) as error:  # e.g. -r __ns:=/a/ or -r __node:=1x
             raise VkdError(f"the node cannot be created with these ROS arguments: {_rcl_reason(error)}",
-                           "remap with -r __ns:=/robot1 (a namespace: /name/name), -r __node:=name "
-                           "(letters, digits and _, not starting with a digit)") from None
+                           REMAP_FIX) from None
         check_parameter_names(node)  # for a node that does not check right after declaring (once only)
     except VkdError as error:
         print(f"{name}: error: {one_line(error)}", file=sys.stderr)
@@ -326,7 +332,7 @@ def read_params_file(path: str) -> dict[str, dict[str, int]]:
 
     from vkd_env.errors import VkdError
 
-    fix = "a params file is YAML: <node name or /**>:, then ros__parameters:, then name: value lines"
+    fix = PARAMS_FILE_FIX
     try:
         text = open(path, encoding="utf-8").read()
     except (OSError, UnicodeDecodeError) as error:
@@ -421,14 +427,13 @@ def _init_rcl(init: Callable[[], None]) -> None:
                            "with spaces)")
         if failure is not None and "remap rule" in str(failure):  # a bad -r (namespace, node name, topic)
             raise VkdError(f"the ROS arguments do not parse: {_rcl_reason(failure)}",
-                           "remap with -r __ns:=/robot1 (a namespace: /name/name), -r __node:=name, "
-                           "-r vkd/action:=other/name (letters, digits, _ and /)")
+                           REMAP_FIX)
         os.write(2, written)
         if failure is not None:
             raise failure
         return
     raise VkdError(f"params file {match['file']}: {' '.join(match['why'].split())} (rcl could not read it)",
-                   "a params file is YAML: <node name or /**>:, then ros__parameters:, then name: value lines")
+                   PARAMS_FILE_FIX)
 
 
 def _rcl_reason(error: Exception) -> str:

@@ -162,7 +162,9 @@ class RosLoop:
 
     def _on_diag(self, msg) -> None:
         """Keep this loop's statuses, by their root-namespace names (``vkd/head_node``) whatever the namespace."""
-        prefix = self.namespace.strip("/") + "/" if self.namespace != "/" else ""
+        from vkd_env.spin import status_name
+
+        prefix = status_name(self.namespace, "")  # what a node in this namespace puts before its status names
         for s in msg.status:
             if s.name.startswith(prefix):
                 self.diagnostics[s.name[len(prefix):]] = {kv.key: kv.value for kv in s.values} | {"_message": s.message}

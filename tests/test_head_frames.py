@@ -275,10 +275,14 @@ def test_a_resend_is_answered_again_and_not_pushed_twice(head, episode):
         msg = as_message("rgb8", rgb, obs, client.next_stamp(), f"{ep}/{t}")
         assert close(client.ask(msg), logits), t
         if t == 6:
-            before = int(client.diag_after(time.time_ns())["resends"])
+            diag = client.diag_after(time.time_ns())
+            before, decoded = int(diag["resends"]), int(diag["decoded"])
             again = client.ask(msg)  # the same message, same stamp: what env_node resends
             assert close(again, logits) and len(client.answers[stamp_to_ns(msg.header.stamp)]) == 2
-    assert int(client.diag_after(time.time_ns())["resends"]) == before + 1
+            # answered from the stack it made: the frame is not decoded (nor converted) a second time
+            assert int(client.diag_after(time.time_ns())["decoded"]) == decoded
+    diag = client.diag_after(time.time_ns())
+    assert int(diag["resends"]) == before + 1 and int(diag["decoded"]) == decoded + 3  # frames 7, 8, 9
 
 
 def test_frames_that_all_carry_one_stamp_are_each_pushed_not_taken_for_resends(head, episode):

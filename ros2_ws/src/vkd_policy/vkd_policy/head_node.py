@@ -16,7 +16,7 @@
   frames without env_node's episode ids a stamp more than ``stack_timeout_s`` after the last one
   (header stamps, not arrival times: a replayed stream behaves as it was recorded), and a change of
   frame size (warned). A frame with the last one's stamp, frame id and bytes is a resend: answered
-  again from the same stack, never pushed twice; the same stamp with other bytes is a new frame
+  again from the same stack, never decoded or pushed twice; the same stamp with other bytes is a new frame
   (counted as ``repeated_stamps``, warned: the stream does not set ``header.stamp``);
 * parameters: ``head`` (teacher|d512|d16|d8|angle|amplitude), ``env`` (cartpole|acrobot),
   ``teacher_checkpoint`` (empty: the shipped ``models/teachers/<env>_seed0.pt``), ``head_checkpoint``
@@ -300,6 +300,7 @@ class HeadNode(ManagedNode):
             self.create_subscription(Image, OBS_TOPIC, self._on_observation, OBS_SUB_QOS)
         else:
             self.counts["resends"] = 0
+            self.counts["decoded"] = 0  # frames read (a resend or a copy on the other topic is not)
             self.counts["other_transport_copies"] = 0
             self.counts["repeated_stamps"] = 0
             self._subscribe_frames(str(self.get_parameter("image_topic").value),
@@ -477,11 +478,17 @@ class HeadNode(ManagedNode):
         return response
 
     def _on_frame(self, msg: Image | CompressedImage, read: Reader, transport: str) -> None:
-        """One frame: check and decode it, then answer from the stack (a resend) or push it and answer."""
+        """One frame: a resend (the last pushed frame again) is answered from its stack before any decoding;
+        any other is checked, decoded, pushed and answered."""
         start = time.perf_counter()
         self.counts["frames"] += 1
-        if self.stream is not None and self.stream.is_other_transport_copy(stamp_to_ns(msg.header.stamp), transport):
+        stamp = stamp_to_ns(msg.header.stamp)
+        if self.stream is not None and self.stream.is_other_transport_copy(stamp, transport):
             self.counts["other_transport_copies"] += 1  # the same frame on the other topic: answered once already
+            return
+        if self._serving() and self._stream().is_resend(stamp, msg.header.frame_id, msg.data):
+            self.counts["resends"] += 1  # the same id and bytes as the last pushed frame: its stack, not decoded again
+            self._answer(self.stream.current, msg.header.stamp, start)
             return
         try:
             pixels, encoding = read(msg)  # every size is checked before anything is allocated
@@ -495,14 +502,10 @@ class HeadNode(ManagedNode):
             self._malformed("compressed" if isinstance(msg, CompressedImage) else "other",
                             f"{type(error).__name__}: {' '.join(str(error).split())[:200]}", "frame")
             return
+        self.counts["decoded"] += 1
         if not self._serving():
             return
         stream = self._stream()
-        stamp = stamp_to_ns(msg.header.stamp)
-        if stream.is_resend(stamp, msg.header.frame_id, msg.data):
-            self.counts["resends"] += 1
-            self._answer(stream.current, msg.header.stamp, start)
-            return
         if stream.is_resend(stamp):  # the same stamp, another frame: the publisher does not stamp its frames
             self.counts["repeated_stamps"] += 1
             if self.counts["repeated_stamps"] in (1, 1000):

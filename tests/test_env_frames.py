@@ -79,8 +79,9 @@ def same_message(a, b) -> bool:
 
 
 def check_frame(client: FrameClient, msg: Image, want: np.ndarray, fmt: str, frame_id: str, compressed: bool,
-                stacked: np.ndarray | None) -> None:
-    """(i) the frame (and its PNG, and in ``both`` mode the stacked observation) is the env's; (ii) one stamp."""
+                stacked: np.ndarray | None, compression: str = "png") -> None:
+    """(i) the frame (and its PNG, and in ``both`` mode the stacked observation) is the env's (a JPEG:
+    close to it, and really a JPEG); (ii) one stamp."""
     stamp = stamp_to_ns(msg.header.stamp)
     assert (msg.encoding, msg.header.frame_id) == (fmt, frame_id)
     pixels, _ = image_to_array(msg)
@@ -90,8 +91,14 @@ def check_frame(client: FrameClient, msg: Image, want: np.ndarray, fmt: str, fra
         png = client.copies_on(COMPRESSED, stamp)[0]
         decoded, _ = compressed_to_array(png)
         unpacked = decoded[:, :, 0] if fmt == "mono8" else decoded[:, :, ::-1]  # colour PNGs hold BGR
-        np.testing.assert_array_equal(unpacked, want, err_msg=frame_id)
+        if compression == "png":
+            np.testing.assert_array_equal(unpacked, want, err_msg=frame_id)
+        else:  # lossy: the same picture within a few grey levels on average, and not by accident the raw bytes
+            assert bytes(png.data[:3]) == b"\xff\xd8\xff", frame_id  # a JPEG's start-of-image marker
+            error = np.abs(unpacked.astype(np.int16) - want.astype(np.int16))
+            assert error.mean() < 2.0 and unpacked.shape == want.shape, (frame_id, error.mean())
         assert png.header.frame_id == frame_id and png.format.startswith(fmt)
+        assert f"; {compression} compressed" in png.format, png.format
     if stacked is not None:
         client.spin_until(lambda: client.stacked(stamp), timeout=10, what=f"the stacked observation of {frame_id}")
         obs_msg = client.stacked(stamp)[0]
@@ -114,7 +121,7 @@ def check_resend(client: FrameClient, msg: Image, compressed: bool, stacked: boo
 
 
 def drive(procs, client: FrameClient, env: str, fmt: str, publish: str = "frames", compressed: bool = False,
-          cut_at: int | None = None, seed: int = 4) -> None:
+          cut_at: int | None = None, seed: int = 4, compression: str = "png") -> None:
     """Run env_node's 2 episodes against the in-process env, answering each frame from its bytes.
 
     ``cut_at``: end each episode with /vkd/reset after this many steps (Acrobot runs 500 otherwise).
@@ -122,7 +129,7 @@ def drive(procs, client: FrameClient, env: str, fmt: str, publish: str = "frames
     from std_srvs.srv import Trigger
 
     params = [f"env:={env}", f"seed:={seed}", f"publish:={publish}", f"frame_format:={fmt}"]
-    node = start_env_node(procs, *params, *(["compressed:=true"] if compressed else []))
+    node = start_env_node(procs, *params, *(["compressed:=true", f"compression:={compression}"] if compressed else []))
     ref = PixelEnv(env) if fmt == "mono8" else PixelEnv(env, renderer="gymnasium", render_mode="rgb_array")
     obs, _ = ref.reset(seed=seed)
     reset = client.node.create_client(Trigger, "/vkd/reset") if cut_at else None
@@ -133,7 +140,7 @@ def drive(procs, client: FrameClient, env: str, fmt: str, publish: str = "frames
         msg = client.unique(IMAGE_TOPIC)[-1]
         want = obs[-1] if fmt == "mono8" else ref.render()
         check_frame(client, msg, want, fmt, f"vkd/{env}/{episode}/{t}", compressed,
-                    obs if publish == "both" else None)
+                    obs if publish == "both" else None, compression)
         if answered == RESEND_AT:
             check_resend(client, msg, compressed, stacked=publish == "both")
         if cut_at and t == cut_at:  # abandon the episode: the node starts the next one (or finishes)
@@ -187,11 +194,17 @@ def test_compressed_frames_are_the_lossless_png_of_the_raw_frame(procs, client):
     drive(procs, client, "acrobot", "rgb8", compressed=True, cut_at=12)
 
 
+def test_compressed_jpeg_frames_are_jpegs_close_to_the_raw_frame(procs, client):
+    drive(procs, client, "acrobot", "rgb8", compressed=True, cut_at=6, compression="jpeg")
+
+
 @pytest.mark.parametrize("arg,name", [("publish:=video", "publish"), ("frame_format:=bgr8", "frame_format"),
-                                      ("compressed:=maybe", "compressed"), ("compressed:=true", "compressed"),
-                                      ("frame_format:=rgb8", "frame_format")])
+                                      ("compressed:=maybe", "compressed"), ("compression:=gif", "compression"),
+                                      ("compressed:=true", "compressed"), ("frame_format:=rgb8", "frame_format"),
+                                      ("compression:=jpeg", "compression")])
 def test_a_bad_frame_parameter_is_refused_by_name_with_exit_code_2(arg, name):
-    """The last two are legal values that do nothing with the default publish:=stacked."""
+    """The last three are legal values that do nothing with the default publish:=stacked (or, compression,
+    without compressed:=true)."""
     run = subprocess.run([ROS2, "run", "vkd_env", "env_node", "--ros-args", "-p", arg], capture_output=True, text=True,
                          timeout=60, stdin=subprocess.DEVNULL)
     out = run.stdout + run.stderr

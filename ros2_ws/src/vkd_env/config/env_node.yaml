@@ -12,5 +12,6 @@ env_node:
     resend_s: 1.0              # lockstep: re-send an unanswered observation after this long (s)
     publish: stacked           # stacked | frames | both
     frame_format: mono8        # frames: mono8 | rgb8 (publish: frames or both only)
-    compressed: false          # frames: also PNG on vkd/image/compressed (publish: frames or both only)
+    compressed: false          # frames: also compressed on vkd/image/compressed (publish: frames or both only)
+    compression: png           # compressed: png (lossless) | jpeg (lossy)
     autostart: true            # configure -> activate at start; false: wait for change_state

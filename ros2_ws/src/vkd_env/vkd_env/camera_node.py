@@ -45,7 +45,7 @@ from rclpy.parameter import Parameter
 from sensor_msgs.msg import CompressedImage, Image
 
 from vkd_env.errors import VkdError
-from vkd_env.images import frame_to_compressed, frame_to_image
+from vkd_env.images import COMPRESSIONS, frame_to_compressed, frame_to_image
 from vkd_env.spin import check_parameter_names, declare_checked, linger, publish_status, run_node, serve_until_done
 from vkd_env.topics import COMPRESSED_SUFFIX, IMAGE_TOPIC, OBS_QOS
 
@@ -61,7 +61,7 @@ SUBSCRIBER_GRACE_S = 0.5
 FASTEST_PERIOD_S = 0.001
 SOURCE_FIX = ("pass -p source:= a video file, a folder of images (png/jpg/jpeg/bmp), a camera device /dev/videoN "
               "or a camera index N")
-CHOICES = {"encoding": ("bgr8", "rgb8", "mono8"), "compression": ("png", "jpeg")}
+CHOICES = {"encoding": ("bgr8", "rgb8", "mono8"), "compression": COMPRESSIONS}
 # (name, default, description, limits): read-only, fixed at start
 PARAMETERS = (
     ("source", "", "video file, image folder, /dev/videoN or camera index N (required)", {}),

@@ -17,8 +17,9 @@ Topic contract (names and QoS in :mod:`vkd_env.topics`; ``docs/topics.md`` has t
 * ``vkd/image`` (``sensor_msgs/Image``, published with ``publish:=frames|both``): the step's newest
   frame alone, like a camera: ``frame_format:=mono8`` (default) the env's newest 84x84 grey frame
   (``obs[-1]``), ``rgb8`` the full-size render (600x400 CartPole, 500x500 Acrobot). Same stamp, frame
-  id and QoS as the stacked observation, and re-sent with it; ``compressed:=true`` adds its lossless
-  PNG form on ``vkd/image/compressed`` (``sensor_msgs/CompressedImage``). Made by
+  id and QoS as the stacked observation, and re-sent with it; ``compressed:=true`` adds its
+  ``compression`` form (``png``, lossless, the default; ``jpeg``, lossy) on ``vkd/image/compressed``
+  (``sensor_msgs/CompressedImage``). Made by
   :mod:`vkd_env.images`; ``docs/cameras.md`` has the modes.
 * ``vkd/action`` (``sensor_msgs/Joy``, subscribed): ``buttons[0]`` is the action,
   ``axes`` may carry the logits; ``header.stamp`` must equal the observation's stamp.
@@ -69,7 +70,7 @@ from std_srvs.srv import Trigger
 
 from vkd_env.envs import ENV_IDS, MAX_STEPS, PixelEnv
 from vkd_env.errors import VkdError
-from vkd_env.images import frame_to_compressed, frame_to_image
+from vkd_env.images import COMPRESSIONS, frame_to_compressed, frame_to_image
 from vkd_env.spin import ManagedNode, check_parameter_names, declare_checked, linger, publish_status, run_node, serve_until_done
 from vkd_env.topics import (ACTION_QOS, ACTION_TOPIC, COMPRESSED_SUFFIX, EPISODE_QOS, EPISODE_TOPIC, IMAGE_TOPIC,
                             OBS_QOS, OBS_TOPIC, RESET_SERVICE, TRANSITION_FIELDS, TRANSITION_TOPIC, ns_to_stamp,
@@ -79,7 +80,8 @@ from vkd_env.topics import (ACTION_QOS, ACTION_TOPIC, COMPRESSED_SUFFIX, EPISODE
 # observation goes out again (long enough that a head that heard it answers first, so no duplicate)
 REMATCH_GRACE_S = 0.5
 CHOICES = {"env": tuple(ENV_IDS), "mode": ("lockstep", "realtime"), "renderer": ("fast", "gymnasium"),
-           "publish": ("stacked", "frames", "both"), "frame_format": ("mono8", "rgb8")}
+           "publish": ("stacked", "frames", "both"), "frame_format": ("mono8", "rgb8"),
+           "compression": COMPRESSIONS}
 # (name, default, description, limits): every parameter typed and bounded; read-only (fixed at start)
 PARAMETERS = (
     ("env", "cartpole", "environment", dict(choices=CHOICES["env"])),
@@ -96,7 +98,9 @@ PARAMETERS = (
      dict(choices=CHOICES["publish"])),
     ("frame_format", "mono8", "frames: mono8 (the newest 84x84 grey frame) or rgb8 (the full-size render; "
                               "uses gymnasium's renderer)", dict(choices=CHOICES["frame_format"])),
-    ("compressed", False, "frames: also publish each frame PNG-compressed on vkd/image/compressed", {}),
+    ("compressed", False, "frames: also publish each frame compressed on vkd/image/compressed", {}),
+    ("compression", "png", "compressed:=true: png (lossless) or jpeg (quality 95, lossy: a policy served it may "
+                           "act differently)", dict(choices=CHOICES["compression"])),
     ("autostart", True, "walk the lifecycle configure -> activate at start (false: stay unconfigured, publishing "
      "nothing, until configured and activated through env_node/change_state)", {}),
 )
@@ -113,9 +117,9 @@ def served_topics(publish: str, compressed: bool) -> dict[str, type]:
 
 
 def frame_messages(obs: np.ndarray, rgb: np.ndarray | None, stamp_ns: int, frame_id: str, *, stacked: bool,
-                   frame_format: str | None, compressed: bool) -> dict[str, Image | CompressedImage]:
+                   frame_format: str | None, compressed: bool, compression: str = "png") -> dict[str, Image | CompressedImage]:
     """One step's messages by topic, all with the step's stamp and frame id: the stacked observation, the
-    frame (``mono8``: ``obs[-1]``; ``rgb8``: the full-size render ``rgb``) and its PNG form."""
+    frame (``mono8``: ``obs[-1]``; ``rgb8``: the full-size render ``rgb``) and its ``compression`` form."""
     msgs: dict[str, Image | CompressedImage] = {}
     if stacked:
         msgs[OBS_TOPIC] = observation_to_image(obs, stamp_ns, frame_id)
@@ -124,12 +128,16 @@ def frame_messages(obs: np.ndarray, rgb: np.ndarray | None, stamp_ns: int, frame
         msgs[IMAGE_TOPIC] = frame_to_image(frame, frame_format, stamp_ns, frame_id)
         if compressed:
             msgs[IMAGE_TOPIC + COMPRESSED_SUFFIX] = frame_to_compressed(frame, frame_format, stamp_ns, frame_id,
-                                                                        fmt="png")
+                                                                        fmt=compression)
     return msgs
 
 
 def _check_frame_options(p: dict) -> None:
-    """``frame_format`` and ``compressed`` describe frames: refused (by name) where none are published."""
+    """``frame_format`` and ``compressed`` describe frames: refused (by name) where none are published;
+    ``compression`` describes compressed frames: refused without ``compressed:=true``."""
+    if p["compression"] != "png" and not p["compressed"]:
+        raise VkdError(f"parameter compression={p['compression']!r} has no effect without compressed:=true",
+                       "add -p compressed:=true (and publish:=frames or both), or leave compression out")
     if p["publish"] != "stacked":
         return
     for name, default in (("frame_format", "mono8"), ("compressed", False)):
@@ -152,7 +160,7 @@ class EnvNode(ManagedNode):
         _check_frame_options(p)
         check_parameter_names(self)
         self.env_name, self.seed, self.episodes, self.mode = p["env"], int(p["seed"]), int(p["episodes"]), p["mode"]
-        self.publish_mode, self.compressed = p["publish"], bool(p["compressed"])
+        self.publish_mode, self.compressed, self.compression = p["publish"], bool(p["compressed"]), p["compression"]
         self.frame_format = None if self.publish_mode == "stacked" else p["frame_format"]
         self.rgb = self.frame_format == "rgb8"  # full-size frames exist only from gymnasium's renderer
         self.renderer = "gymnasium" if self.rgb else p["renderer"]
@@ -218,7 +226,7 @@ class EnvNode(ManagedNode):
                 self._send_pending()  # the first observation, or the paused one again (same stamp)
             what = {"stacked": "stacked observations", "frames": f"{self.frame_format} frames",
                     "both": f"stacked observations and {self.frame_format} frames"}[self.publish_mode]
-            what += " (and their PNG)" if self.compressed else ""
+            what += f" (and their {self.compression.upper()})" if self.compressed else ""
             self.get_logger().info(f"serving {ENV_IDS[self.env_name]} in {self.mode} mode, seed {self.seed}, "
                                    f"episodes {self.episodes or 'forever'}; publishing {what}")
             if self.rgb:
@@ -274,7 +282,7 @@ class EnvNode(ManagedNode):
         rgb = self.env.render() if self.frame_format == "rgb8" else None  # the render behind obs[-1], kept by the env
         self.pending_msgs = frame_messages(obs, rgb, self.pending, f"vkd/{self.env_name}/{self.episode}/{self.t}",
                                            stacked=self.publish_mode != "frames", frame_format=self.frame_format,
-                                           compressed=self.compressed)
+                                           compressed=self.compressed, compression=self.compression)
         if self.active:
             self._send_pending()
 

@@ -45,6 +45,11 @@ def frame_to_image(frame: np.ndarray, encoding: str, stamp_ns: int, frame_id: st
     return msg
 
 
+#: ``sensor_msgs/CompressedImage`` formats vkd writes (``compression`` of env_node and camera_node):
+#: png is lossless, jpeg (quality 95) is lossy.
+COMPRESSIONS = ("png", "jpeg")
+
+
 def frame_to_compressed(frame: np.ndarray, encoding: str, stamp_ns: int, frame_id: str, fmt: str = "png",
                         jpeg_quality: int = 95) -> CompressedImage:
     """A frame compressed as ``png`` (lossless) or ``jpeg``; ``format`` is ``"<encoding>; <fmt> compressed

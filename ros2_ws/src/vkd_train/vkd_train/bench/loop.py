@@ -10,8 +10,12 @@ depend on the weights); the teacher is the shipped one for ``--env``.
 
 ``--input`` picks how frames reach the head (several side by side in one run, ratios printed):
 ``stacked`` (env_node's 8UC4 stacks, the fast path), ``mono8`` (84x84 grey frames, the head stacks
-them), ``rgb8`` (full-size renders from gymnasium's renderer), ``png`` (PNG-compressed mono8).
+them), ``rgb8`` (full-size renders from gymnasium's renderer), ``png`` (PNG-compressed mono8),
+``jpeg`` (full-size renders JPEG-compressed at quality 95, read from the compressed topic only).
 Targets: stacked >= 0.6x in process; mono8 >= 0.9x stacked; rgb8 >= 100 steps/s with p99 <= 20 ms.
+Every route prints the mean return of the episodes that ended while it was measured: the lossless
+routes drive the same episodes as ``stacked``; JPEG is lossy, so its return is reported beside the
+lossless full-size route's, never claimed equal.
 
 ``--soak N`` runs N lockstep steps in one input mode and checks that no step was lost or repeated
 (env_node's counters) and that the resident memory of both nodes grew by less than 20 MB from step
@@ -37,6 +41,8 @@ INPUTS = {
     "mono8": ({"publish": "frames", "frame_format": "mono8"}, {"input": "frames"}),
     "rgb8": ({"publish": "frames", "frame_format": "rgb8"}, {"input": "frames"}),
     "png": ({"publish": "frames", "frame_format": "mono8", "compressed": "true"}, {"input": "frames"}),
+    "jpeg": ({"publish": "frames", "frame_format": "rgb8", "compressed": "true", "compression": "jpeg"},
+             {"input": "frames", "image_transport": "compressed"}),
 }
 SOAK_RSS_MB = 20.0
 
@@ -108,9 +114,10 @@ def over_ros(env: str, head: str, teacher: Path, ckpt: Path | None, steps: int, 
         loop.spin_until(lambda: int(d().get("steps", 0)) >= s0 + steps, 3600 if soak else 600, f"{steps} steps")
         s1, t1 = int(d()["steps"]), time.monotonic()
         diag = d()
+        ended = [float(e["return"]) for e in loop.episodes if t0 <= e["_received"] <= t1]
         head_diag = dict(loop.diagnostics.get("vkd/head_node", {}))
         out = {"input": input, "steps_per_s": (s1 - s0) / (t1 - t0), "frame_to_action_p50_ms": float(diag["wait_p50_ms"]),
-               "frame_to_action_p99_ms": float(diag["wait_p99_ms"])}
+               "frame_to_action_p99_ms": float(diag["wait_p99_ms"]), "returns": ended}
         if soak:
             end = (_rss_mb(loop.env_proc), _rss_mb(loop.head))
             out.update(steps=s1 - s0, env_counts={k: int(diag[k]) for k in ("stale", "duplicate", "resent", "rematched",
@@ -159,6 +166,11 @@ def soak(env: str, steps: int, seed: int, head: str, input: str, namespace: str 
     return r
 
 
+def mean_return(returns: list[float]) -> str:
+    """``"487.5 (4)"``: the mean return and how many episodes ended; ``"- (0)"`` when none did."""
+    return f"{np.mean(returns):.1f} ({len(returns)})" if returns else "- (0)"
+
+
 def run(args: argparse.Namespace) -> int:
     inputs = tuple(dict.fromkeys(args.input))
     if args.soak:
@@ -178,13 +190,13 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(rows, indent=2))
         return 0
-    print(f"{'head':10s} {'input':8s} {'ROS steps/s':>12s} {'p50 ms':>8s} {'p99 ms':>8s} | {'in-process steps/s':>19s} "
-          f"{'policy p99 ms':>14s} {'ROS/in-proc':>12s}")
+    print(f"{'head':10s} {'input':8s} {'ROS steps/s':>12s} {'p50 ms':>8s} {'p99 ms':>8s} {'return (episodes)':>18s} | "
+          f"{'in-process steps/s':>19s} {'policy p99 ms':>14s} {'ROS/in-proc':>12s}")
     for r in rows:
         ros, loc = r["ros"], r["in_process"]
         print(f"{r['head']:10s} {ros['input']:8s} {ros['steps_per_s']:12.0f} {ros['frame_to_action_p50_ms']:8.2f} "
-              f"{ros['frame_to_action_p99_ms']:8.2f} | {loc['steps_per_s']:19.0f} {loc['policy_p99_ms']:14.2f} "
-              f"{ros['steps_per_s'] / loc['steps_per_s']:11.2f}x")
+              f"{ros['frame_to_action_p99_ms']:8.2f} {mean_return(ros['returns']):>18s} | {loc['steps_per_s']:19.0f} "
+              f"{loc['policy_p99_ms']:14.2f} {ros['steps_per_s'] / loc['steps_per_s']:11.2f}x")
     for head in dict.fromkeys(r["head"] for r in rows):
         by = {r["ros"]["input"]: r for r in rows if r["head"] == head}
         if "stacked" in by:
@@ -202,4 +214,10 @@ def run(args: argparse.Namespace) -> int:
             ok = q["steps_per_s"] >= 100 and q["frame_to_action_p99_ms"] <= 20
             print(f"{head} rgb8 full size: {q['steps_per_s']:.0f} steps/s (target >= 100), p99 "
                   f"{q['frame_to_action_p99_ms']:.2f} ms (target <= 20): {'met' if ok else 'NOT met'}")
+        if "jpeg" in by:
+            j = by["jpeg"]["ros"]
+            ref = by.get("rgb8", by.get("stacked"))
+            versus = f" against {mean_return(ref['ros']['returns'])} lossless ({ref['ros']['input']})" if ref else ""
+            print(f"{head} jpeg (quality 95, lossy): {j['steps_per_s']:.0f} steps/s, return {mean_return(j['returns'])}"
+                  f"{versus}; not claimed equal")
     return 0

@@ -240,9 +240,10 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--steps", type=POSITIVE_INT, default=2000, help="steps measured per head over ROS")
     q.add_argument("--heads", nargs="+", default=["teacher", "d512", "d16", "d8", "angle", "amplitude"],
                    choices=["teacher", *HEADS], help="heads to measure (default: all)")
-    q.add_argument("--input", nargs="+", default=["stacked"], choices=["stacked", "mono8", "rgb8", "png"],
+    q.add_argument("--input", nargs="+", default=["stacked"], choices=["stacked", "mono8", "rgb8", "png", "jpeg"],
                    help="how frames reach the head, each measured side by side: stacked (env_node's 4-frame stacks), "
-                        "mono8 (84x84 grey frames), rgb8 (full-size renders), png (compressed mono8); default stacked")
+                        "mono8 (84x84 grey frames), rgb8 (full-size renders), png (compressed mono8), jpeg (full-size "
+                        "renders as JPEG, lossy: its return is reported, not claimed equal); default stacked")
     q.add_argument("--soak", type=POSITIVE_INT, default=0, metavar="N",
                    help="instead: N lockstep steps with the first --heads and --input; checks no step lost or repeated "
                         "and node memory growth < 20 MB (exit 1 if not)")

@@ -19,6 +19,11 @@ from vkd_train.launch.processes import claim_domain  # noqa: E402
 
 os.environ["ROS_DOMAIN_ID"] = str(claim_domain(range(1, 51)))
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+# the Fast DDS profile vkd's nodes use (vkd_env.dds), for this process's own test clients too; the
+# shell's choice of profile, if any, is kept as a user's would be
+from vkd_env.dds import use_vkd_profile  # noqa: E402
+
+use_vkd_profile()
 os.environ.setdefault("PYTHONUNBUFFERED", "1")
 if "AMENT_PREFIX_PATH" not in os.environ and INSTALL.is_dir():
     os.environ["AMENT_PREFIX_PATH"] = os.pathsep.join(
@@ -110,3 +115,13 @@ def pytest_collection_modifyitems(config, items):
                 if ROS_FIXTURES & set(getattr(item, "fixturenames", ())) and item.get_closest_marker("ros") is None]
     if unmarked:
         raise pytest.UsageError("tests that start ROS 2 processes without @pytest.mark.ros: " + ", ".join(unmarked))
+    # longest files first (measured wall time, 2 workers, 2026-12-18): `make test` runs two pytest-xdist
+    # workers that take whole files in this order, so the long ones start early and both end together
+    first = {name: rank for rank, name in enumerate(LONGEST_FILES)}
+    items.sort(key=lambda item: first.get(Path(str(item.fspath)).name, len(first)))  # stable: the rest keep their order
+
+
+#: The test files that take longest, longest first (see pytest_collection_modifyitems).
+LONGEST_FILES = ("test_node_trust.py", "test_teacher.py", "test_ros2_verbs.py", "test_bags.py", "test_distill.py",
+                 "test_sweep_report.py", "test_namespaces.py", "test_device.py", "test_head_frames.py",
+                 "test_lifecycle.py", "test_params_file.py", "test_loop.py", "test_routes.py", "test_faults.py")

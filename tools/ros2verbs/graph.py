@@ -157,6 +157,9 @@ class Session:
         from rclpy.executors import SingleThreadedExecutor
         from rclpy.signals import SignalHandlerOptions
 
+        from vkd_env.dds import use_vkd_profile
+
+        use_vkd_profile()  # as vkd's nodes: `topic hz` on full-size frames measures them, not UDP fragmenting
         self._rclpy = rclpy
         self.context = rclpy.Context()
         rclpy.init(context=self.context, signal_handler_options=SignalHandlerOptions.NO)

@@ -13,7 +13,9 @@ setup(
         ("share/ament_index/resource_index/packages", ["resource/" + PACKAGE]),
         ("share/" + PACKAGE, ["package.xml"]),
         ("share/" + PACKAGE + "/config", sorted(glob("config/*.yaml"))),  # example --params-file files
+        ("share/" + PACKAGE + "/config", [PACKAGE + "/fastdds.xml"]),  # vkd_env.dds: the Fast DDS profile
     ],
+    package_data={PACKAGE: ["fastdds.xml"]},
     install_requires=["setuptools"],
     zip_safe=False,
     maintainer="vkd developers",

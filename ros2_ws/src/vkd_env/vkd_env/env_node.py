@@ -206,6 +206,8 @@ class EnvNode(ManagedNode):
     def on_configure(self, state):
         def configure():
             self.env = PixelEnv(self.env_name, renderer=self.renderer, render_mode="rgb_array" if self.rgb else None)
+            # full-size frames alone: the stacked observation (grey + resize, ~1 ms a step) is never sent
+            self.env.observe = not (self.rgb and self.publish_mode == "frames")
             self.n_actions = int(self.env.action_space.n)
             if self.episodes and self.episode >= self.episodes:
                 self.done = True

@@ -73,22 +73,27 @@ class PixelEnv(gym.Env):
         self.contract = DEFAULT
         self.stack = FrameStack(self.contract)
         self.last_rgb: np.ndarray | None = None  # gymnasium renderer: the RGB render behind the newest frame
+        #: False: reset/step skip the observation (return None) and only render; for a publisher of
+        #: full-size renders alone (env_node ``publish:=frames frame_format:=rgb8``), which never reads it
+        self.observe = True
 
     def _frame(self) -> np.ndarray:
         if self._fast is not None:
             return self._fast.frame(np.asarray(self.base.state, dtype=np.float64))
         self.last_rgb = self.base.render()  # kept: render() returns it instead of drawing the same state twice
-        return to_frame(self.last_rgb)
+        return to_frame(self.last_rgb) if self.observe else None
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
         state, info = self.base.reset(seed=seed, options=options)
-        obs = self.stack.reset(self._frame())
+        frame = self._frame()
+        obs = self.stack.reset(frame) if self.observe else None
         return obs, {**info, "state": np.asarray(state, dtype=np.float32)}
 
     def step(self, action):
         state, reward, terminated, truncated, info = self.base.step(action)
-        obs = self.stack.push(self._frame())
+        frame = self._frame()
+        obs = self.stack.push(frame) if self.observe else None
         return obs, float(reward), bool(terminated), bool(truncated), {**info, "state": np.asarray(state, dtype=np.float32)}
 
     def render(self):

@@ -74,6 +74,9 @@ def init_with_stop_flag(args: list[str] | None = None) -> threading.Event:
     """
     from rclpy.signals import SignalHandlerOptions
 
+    from vkd_env.dds import use_vkd_profile
+
+    use_vkd_profile()  # before the process's first participant: Fast DDS reads its profile once
     _init_rcl(lambda: rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO))
     stop = threading.Event()
 

@@ -16,6 +16,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from vkd_env.dds import use_vkd_profile
 from vkd_env.errors import VkdError
 from vkd_train.launch.processes import check_namespace, namespace_args, private_domain, ros2_command
 
@@ -57,6 +58,7 @@ class RosLoop:
         self.env_cmd = [ros2_command(), "run", "vkd_env", "env_node", "--ros-args", *ns, "-p", f"env:={env}",
                         "-p", f"seed:={seed}", "-p", f"episodes:={episodes}",
                         *[a for k, v in (env_params or {}).items() for a in ("-p", f"{k}:={v}")]]
+        use_vkd_profile()  # the listener gets full-size frames through shared memory too
         self.context = rclpy.Context()
         rclpy.init(context=self.context, domain_id=self.domain)
         self.node = Node("vkd_ros_eval", namespace=self.namespace, context=self.context)

@@ -1,0 +1,40 @@
+"""Which Fast DDS settings a vkd process runs with: vkd's profile for full-size frames, unless the user chose.
+
+Fast DDS sends a message through shared memory only if it fits the writer's segment (512 KB by
+default); a full-size camera frame (600x400 rgb8 is 720 KB) then goes over UDP in 64 KB fragments,
+which costs a third of the loop's rate and triples its p99 latency here. ``fastdds.xml`` (next to this
+module, installed as ``share/vkd_env/config/fastdds.xml``) keeps Fast DDS's own transports with 4 MB
+segments. :func:`use_vkd_profile` points the process at it before its first participant is made (Fast
+DDS reads the file once per process; nodes started from this process inherit it), and leaves alone a
+profile the user chose, another RMW, or ``VKD_FASTDDS_PROFILE=off``.
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import MutableMapping
+
+#: vkd's Fast DDS participant profile.
+PROFILE = Path(__file__).with_name("fastdds.xml")
+#: The variables Fast DDS reads a profile file from (the first is what vkd sets).
+PROFILE_VARS = ("FASTRTPS_DEFAULT_PROFILES_FILE", "FASTDDS_DEFAULT_PROFILES_FILE")
+#: Files Fast DDS loads from the working directory when no variable names one.
+CWD_PROFILES = ("DEFAULT_FASTRTPS_PROFILES.xml", "DEFAULT_FASTDDS_PROFILES.xml")
+FAST_DDS_RMWS = ("rmw_fastrtps_cpp", "rmw_fastrtps_dynamic_cpp")
+
+
+def use_vkd_profile(environ: MutableMapping[str, str] = os.environ, cwd: Path | None = None) -> str:
+    """Set ``FASTRTPS_DEFAULT_PROFILES_FILE`` to vkd's profile where nothing else decides; say what applies."""
+    rmw = environ.get("RMW_IMPLEMENTATION") or FAST_DDS_RMWS[0]
+    if rmw not in FAST_DDS_RMWS:
+        return f"{rmw} with its own settings (vkd's profile is for Fast DDS)"
+    for var in PROFILE_VARS:
+        if environ.get(var):
+            return f"Fast DDS with the profile {environ[var]} ({var})"
+    for name in CWD_PROFILES:
+        if (Path(cwd or Path.cwd()) / name).is_file():
+            return f"Fast DDS with the profile {name} of the working directory"
+    if environ.get("VKD_FASTDDS_PROFILE", "").strip().lower() in ("0", "off", "false", "no"):
+        return "Fast DDS defaults (VKD_FASTDDS_PROFILE=off)"
+    environ[PROFILE_VARS[0]] = str(PROFILE)
+    return f"Fast DDS with vkd's profile {PROFILE} (4 MB shared-memory segments for full-size frames)"

@@ -4,14 +4,16 @@ step, what in-process evaluation gives on the env's own stacked observations.
 env_node publishes ``both`` (its stacked observation, which this listener hashes, and the frame with
 the same stamp); head_node reads only the frames (``input:=frames``) and stacks them with the
 checkpoint's contract. Each of the six shipped policies (the teacher and the five distilled heads
-users deploy; bang-bang Acrobot policies whose action flips with the frames) drives two whole
-episodes on one frames route, each route (full-size rgb8, mono8 84x84, PNG-compressed) with two heads. ``tests/test_head_frames.py`` puts every route through one head frame by frame.
+users deploy; bang-bang Acrobot policies whose action flips with the frames) drives a whole episode
+on each frames route (full-size rgb8, mono8 84x84, PNG-compressed): 18 (head, route) pairs, one
+env_node + head_node per route with the head swapped between episodes.
+``tests/test_head_frames.py`` puts every route through one head frame by frame.
 """
 from __future__ import annotations
 
 import pytest
 
-from steptrace import StepTrace, action_shares, assert_same_steps, ros_trace
+from steptrace import StepTrace, action_shares, assert_same_steps
 from vkd_policy import load_policy, paths
 from vkd_train.launch.ros_eval import RosLoop
 from vkd_train.learn.evaluation import trace
@@ -25,27 +27,69 @@ ROUTES = {  # route -> (env_node parameters, head_node parameters)
     "png": ({"publish": "both", "frame_format": "mono8", "compressed": "true"},
             {"input": "frames", "image_transport": "compressed"}),
 }
-CASES = [("teacher", "rgb8"), ("d512", "mono8"), ("d16", "png"), ("d8", "rgb8"), ("angle", "mono8"), ("amplitude", "png")]
+HEADS = ("teacher", "d512", "d16", "d8", "angle", "amplitude")
+SEED = 21
 
 
-@pytest.mark.parametrize("head,route", CASES, ids=[f"{h}-{r}" for h, r in CASES])
-def test_every_step_over_a_frames_route_equals_in_process(head, route):
+def set_head(loop: RosLoop, head: str) -> None:
+    """``head:=<head>`` on the loop's head_node through its parameter service (the hot swap)."""
+    from rclpy.parameter import Parameter
+    from rclpy.parameter_client import AsyncParameterClient
+
+    client = AsyncParameterClient(loop.node, "head_node")
+    assert client.wait_for_services(timeout_sec=30), "head_node's parameter services"
+    future = client.set_parameters([Parameter("head", value=head)])
+    loop.spin_until(future.done, 60, f"head:={head} to be set")
+    result = future.result().results[0]
+    assert result.successful, result.reason
+
+
+def one_episode(loop: RosLoop) -> tuple[range, list[dict]]:
+    """Abandon the episode under way (vkd/reset) and trace the next one whole, every answer included."""
+    start = loop.restart_episode()
+    episodes = range(start, start + 1)
+    loop.spin_until(lambda: any(int(e["episode"]) == start for e in loop.episodes), 120, f"episode {start}")
+    length = next(int(e["length"]) for e in loop.episodes if int(e["episode"]) == start)
+    loop.spin_until(lambda: len(loop.attached.steps(episodes)) >= length, 120, "every transition")
+    loop.spin_until(lambda: loop.attached.steps(episodes)[-1]["action"] is not None, 10, "the last step's answer")
+    return episodes, loop.attached.steps(episodes)
+
+
+@pytest.mark.parametrize("route", list(ROUTES))
+def test_every_step_of_every_head_over_a_frames_route_equals_in_process(route):
+    """One env_node + head_node per route; the head is swapped (``head`` param) between episodes, and
+    each episode after a swap is compared step by step with in-process evaluation of that head."""
     teacher = paths.default_teacher_path(ENV)
-    ckpt = None if head == "teacher" else paths.default_head_path(ENV, head)
     env_params, head_params = ROUTES[route]
-    episodes, got, _, head_diag = ros_trace(ENV, head, teacher, ckpt, 2, seed=21, env_params=env_params,
-                                            head_params=head_params)
-    policy = load_policy(ckpt or teacher, teacher=teacher if ckpt else None)
-    want = trace(policy, ENV, len(episodes), seed=21, first=episodes.start,
-                 renderer="gymnasium" if route == "rgb8" else "fast")
-    assert sorted(action_shares(want, 3))[-2] >= 0.3  # two actions, each on >= 30 % of steps: frames decide
-    # the listener may miss a stacked observation here (the head never reads that topic, and its writer keeps
-    # depth 1): such a step is checked on its logits and action only; most are checked on all three
-    assert_same_steps(got, want, what=f"{head} over {route} frames", observations_optional=True)
-    assert sum(s["obs_sha256"] is not None for s in got) >= len(got) // 2, "the listener saw too few observations"
-    # the head stacked frames itself: its stack restarted at the episode changes, and no frame was malformed
-    assert int(head_diag.get("stack_restarts_episode", 0)) >= 1, head_diag
+    loop = RosLoop(ENV, "teacher", teacher, None, seed=SEED, episodes=0, attach=StepTrace,
+                   env_params={"resend_s": 60.0, **env_params}, head_params=head_params)
+    traced = {}
+    try:
+        for head in HEADS:
+            if head != "teacher":
+                set_head(loop, head)
+            traced[head] = one_episode(loop)
+        diag = lambda: loop.diagnostics.get("vkd/head_node", {})  # noqa: E731  (1 Hz: wait for one that counts all)
+        loop.spin_until(lambda: diag().get("head") == HEADS[-1] and int(diag().get("actions", 0)) >= sum(
+            len(got) for _, got in traced.values()), 10, "head diagnostics counting the last episode")
+        head_diag = dict(diag())
+    finally:
+        loop.close()
+    for head, (episodes, got) in traced.items():
+        ckpt = None if head == "teacher" else paths.default_head_path(ENV, head)
+        policy = load_policy(ckpt or teacher, teacher=teacher if ckpt else None)
+        want = trace(policy, ENV, len(episodes), seed=SEED, first=episodes.start,
+                     renderer="gymnasium" if route == "rgb8" else "fast")
+        assert sorted(action_shares(want, 3))[-2] >= 0.3, head  # two actions, each on >= 30 % of steps: frames decide
+        assert {st["head"] for st in got} == {head}, f"{head} over {route}: answered by {({st['head'] for st in got})}"
+        # the listener may miss a stacked observation here (the head never reads that topic, and its writer keeps
+        # depth 1): such a step is checked on its logits and action only; most are checked on all three
+        assert_same_steps(got, want, what=f"{head} over {route} frames", observations_optional=True)
+        assert sum(st["obs_sha256"] is not None for st in got) >= len(got) // 2, "the listener saw too few observations"
+    # the head stacked frames itself: its stack restarted at each new episode, and no frame was malformed
+    assert int(head_diag.get("stack_restarts_episode", 0)) >= len(HEADS), head_diag
     assert head_diag.get("malformed") == "0", head_diag
+    assert head_diag.get("swaps") == str(len(HEADS) - 1), head_diag
 
 
 def test_1000_mixed_malformed_frames_unpaced_change_no_step_of_a_frames_loop():
@@ -91,7 +135,7 @@ def test_1000_mixed_malformed_frames_unpaced_change_no_step_of_a_frames_loop():
         episodes = range(loop.first_episode, max(done | {loop.first_episode}) + 2)
         loop.spin_until(lambda: {int(e["episode"]) for e in loop.episodes} >= set(episodes), 120, f"episodes {episodes}")
         total = sum(int(e["length"]) for e in loop.episodes if int(e["episode"]) in episodes)
-        loop.spin_until(lambda: len(loop.attached.steps(episodes)) >= total, 30, "every transition")
+        loop.spin_until(lambda: len(loop.attached.steps(episodes)) >= total, 120, "every transition")
         loop.spin_until(lambda: loop.attached.steps(episodes)[-1]["action"] is not None, 10, "the last step's answer")
         got = loop.attached.steps(episodes)
         diag = dict(loop.diagnostics["vkd/head_node"])

@@ -60,7 +60,7 @@ class StepTrace:
 
 
 def assert_same_steps(got: list[dict], want: list[dict], logits_atol: float = 1e-5, what: str = "over ROS",
-                      unseen: int = 0, observations_optional: bool = False, min_seen: float = 0.9) -> None:
+                      unseen: int = 0, observations_optional: bool = False, min_seen: float = 0.5) -> None:
     """Every step equal: same (episode, t), observation hash, action and logits (to ``logits_atol``), and
     the action the env applied is the one answered.
 
@@ -70,7 +70,8 @@ def assert_same_steps(got: list[dict], want: list[dict], logits_atol: float = 1e
 
     A step whose observation this listener did not see is still checked on its action and logits: the
     env's observation writer keeps depth 1, so a listener lagging behind (a loaded machine) can miss a
-    copy the head did get. At least ``min_seen`` of the steps must have their observation seen and equal;
+    copy the head did get (with another process keeping a core busy, 16 % of them were missed in one
+    run). At least ``min_seen`` of the steps must have their observation seen and equal;
     an observation seen with other bytes always fails. ``observations_optional``: no such share (the
     policy did not read that topic at all, e.g. a head on camera frames)."""
     assert len(got) == len(want), f"{what}: {len(got)} steps, in process {len(want)}"
@@ -116,7 +117,7 @@ def ros_trace(env, head, teacher, ckpt, n: int, seed: int, env_params: dict | No
         loop.spin_until(lambda: {int(e["episode"]) for e in loop.episodes} >= set(episodes), 300, f"episodes {episodes}")
         lengths = {int(e["episode"]): int(e["length"]) for e in loop.episodes}
         total = sum(lengths[k] for k in episodes)
-        loop.spin_until(lambda: len(loop.attached.steps(episodes)) >= total, 30, "every transition")
+        loop.spin_until(lambda: len(loop.attached.steps(episodes)) >= total, 120, "every transition")
         # a step's answer and its transition travel on two topics: the last answers may still be on the way
         # (one writer, in order: once the last step's answer is here, every earlier one is)
         loop.spin_until(lambda: loop.attached.steps(episodes)[-1]["action"] is not None, 10, "the last step's answer")

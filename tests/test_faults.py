@@ -62,7 +62,7 @@ def _complete_episodes(loop, at_least: int) -> range:
     done = sorted(int(e["episode"]) for e in loop.episodes)
     episodes = range(first, done[-1] + 1)
     n = sum(int(e["length"]) for e in loop.episodes if int(e["episode"]) in episodes)
-    loop.spin_until(lambda: len(loop.attached.steps(episodes)) >= n, 30, "every transition")
+    loop.spin_until(lambda: len(loop.attached.steps(episodes)) >= n, 120, "every transition")
     # the answers travel apart from the transitions (one writer, in order): wait for the last step's
     loop.spin_until(lambda: loop.attached.steps(episodes)[-1]["action"] is not None, 10, "the last step's answer")
     return episodes

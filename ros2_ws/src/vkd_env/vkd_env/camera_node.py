@@ -313,9 +313,10 @@ class CameraNode(Node):
 
     def linger(self, stop) -> None:
         """After the last frame: final diagnostics, then wait (bounded) until every reliable subscriber
-        has acknowledged the frames."""
+        has acknowledged the frames and those diagnostics (a monitor sees the end of the source)."""
         self._publish_diagnostics()
-        linger(self, [pub for pub in (self.image_pub, self.compressed_pub) if pub is not None], stop, spin_s=0.5)
+        linger(self, [pub for pub in (self.image_pub, self.compressed_pub, self.diag_pub) if pub is not None], stop,
+               spin_s=0.5)
 
     def _publish_diagnostics(self) -> None:
         now = time.monotonic()

@@ -9,15 +9,20 @@ the pole or the links), and each test head is fitted to it on frames of its own 
   gets a bias that makes action 1 win where the teacher is least sure (about a third of the frames).
   The result plays worse than the teacher but every action matters.
 * Heads: fitted in-process to that teacher's logits (a few hundred Adam steps on the frozen features
-  of ~2000 frames the teacher saw), cached per test process, so a pytest run fits each once.
+  of ~2000 frames the teacher saw), cached in the process and on disk (:func:`_cached`), so a pytest
+  run fits each once, also with several workers (pytest-xdist).
 
 ``tests/test_models.py`` checks that every one of them picks every action on a real share of its
 own evaluation frames, and that the heads agree with their teacher.
 """
 from __future__ import annotations
 
+import fcntl
+import hashlib
 import io
-from functools import lru_cache
+import os
+import tempfile
+from functools import lru_cache, wraps
 from pathlib import Path
 
 import numpy as np
@@ -37,6 +42,46 @@ ACROBOT_ACTION1_SHARE = 0.3
 
 def shipped_teacher(env: str, seed: int) -> Path:
     return ROOT / "models" / "teachers" / f"{env}_seed{seed % 5}.pt"
+
+
+@lru_cache(maxsize=None)
+def _inputs_key() -> str:
+    """A digest of everything a test model is made from: this file, the code of vkd_env and vkd_policy
+    (renderers, encoder, heads, simulators), the shipped teachers and the torch/numpy versions."""
+    digest = hashlib.sha256(f"{torch.__version__} {np.__version__}".encode())
+    src = ROOT / "ros2_ws" / "src"
+    files = [Path(__file__), *sorted((ROOT / "models" / "teachers").glob("*.pt"))]
+    for package in ("vkd_env/vkd_env", "vkd_policy/vkd_policy"):
+        files += sorted(p for p in (src / package).rglob("*") if p.suffix in (".py", ".c"))
+    for path in files:
+        digest.update(path.name.encode() + path.read_bytes())
+    return digest.hexdigest()[:20]
+
+
+CACHE = Path(tempfile.gettempdir()) / f"vkd-test-models-{os.getuid()}"
+
+
+def _cached(make):
+    """``make(*args) -> bytes`` kept in this process and in ``CACHE`` under a key of its inputs
+    (:func:`_inputs_key`), so the workers of one run, and later runs of the same code, fit each model
+    once; a lock makes a second worker wait for the first one's result instead of fitting it again.
+    Writes are atomic (a rename), so a killed run leaves no half file."""
+    @lru_cache(maxsize=None)
+    @wraps(make)
+    def cached(*args) -> bytes:
+        CACHE.mkdir(mode=0o700, exist_ok=True)
+        name = hashlib.sha256(repr((make.__name__, args, _inputs_key())).encode()).hexdigest()[:24]
+        path = CACHE / f"{name}.pt"
+        with open(CACHE / f"{name}.lock", "w") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            if path.is_file():
+                return path.read_bytes()
+            data = make(*args)
+            tmp = CACHE / f"{name}.{os.getpid()}.tmp"
+            tmp.write_bytes(data)
+            os.replace(tmp, path)
+            return data
+    return cached
 
 
 def _frames(policy, env: str, n: int, seed: int, epsilon: float = 0.2) -> np.ndarray:
@@ -61,7 +106,7 @@ def _frames(policy, env: str, n: int, seed: int, epsilon: float = 0.2) -> np.nda
     return np.concatenate(out)[:n]
 
 
-@lru_cache(maxsize=None)
+@_cached
 def _teacher_bytes(env: str, seed: int) -> bytes:
     """The test teacher of ``env``: a shipped teacher, for Acrobot with action 1 made common."""
     torch.manual_seed(seed)
@@ -92,7 +137,7 @@ def teacher_modules(env: str, seed: int = 0):
     return encoder.eval(), head.eval()
 
 
-@lru_cache(maxsize=None)
+@_cached
 def _head_bytes(env: str, name: str, seed: int) -> bytes:
     """A ``name`` head fitted to the test teacher's logits on its frozen features."""
     from vkd_policy.policy import Policy

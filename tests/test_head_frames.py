@@ -285,6 +285,56 @@ def test_a_resend_is_answered_again_and_not_pushed_twice(head, episode):
     assert int(diag["resends"]) == before + 1 and int(diag["decoded"]) == decoded + 3  # frames 7, 8, 9
 
 
+def test_a_copy_of_the_last_frame_with_a_broken_header_is_refused_not_taken_for_a_resend(head, episode):
+    """Same stamp, id and bytes but another step: not what env_node resends, so it is read, and refused."""
+    client, _, _ = head
+    ep = client.new_episode()
+    rgb, obs, logits = episode[0]
+    msg = as_message("rgb8", rgb, obs, client.next_stamp(), f"{ep}/0")
+    assert close(client.ask(msg), logits)
+    diag = client.diag_after(time.time_ns())
+    resends, step_errors = int(diag["resends"]), int(diag.get("malformed_step", 0))
+    broken = as_message("rgb8", rgb, obs, stamp_to_ns(msg.header.stamp), f"{ep}/0")
+    broken.step = msg.step - 1  # shorter than width x channels
+    client.publish(broken)
+    client.spin_until(lambda: int(client.diag_after(time.time_ns()).get("malformed_step", 0)) == step_errors + 1, 10,
+                      "the broken copy counted as malformed")
+    assert int(client.diag_after(time.time_ns())["resends"]) == resends
+    assert len(client.answers[stamp_to_ns(msg.header.stamp)]) == 1  # no second answer
+
+
+def test_frames_while_inactive_are_each_ignored_once_resends_included(head, episode):
+    from lifecycle_msgs.msg import Transition
+    from lifecycle_msgs.srv import ChangeState
+
+    client, _, _ = head
+    change_state = client.node.create_client(ChangeState, "/head_node/change_state")
+
+    def change(transition: int) -> None:
+        assert change_state.wait_for_service(timeout_sec=10)
+        future = change_state.call_async(ChangeState.Request(transition=Transition(id=transition)))
+        client.spin_until(future.done, 20, f"transition {transition}")
+        assert future.result().success
+
+    ep = client.new_episode()
+    first = as_message("rgb8", *episode[0][:2], client.next_stamp(), f"{ep}/0")
+    assert close(client.ask(first), episode[0][2])
+    before = int(client.diag_after(time.time_ns())["ignored"])
+    change(Transition.TRANSITION_DEACTIVATE)
+    try:
+        second = as_message("rgb8", *episode[1][:2], client.next_stamp(), f"{ep}/1")
+        for msg in (first, second, second):  # a resend of the last pushed frame, a new frame, its resend
+            client.publish(msg)
+        client.spin_until(lambda: int(client.diag_after(time.time_ns())["ignored"]) >= before + 3, 10, "3 frames ignored")
+        client.spin(0.3)
+        assert int(client.diag_after(time.time_ns())["ignored"]) == before + 3  # each once, not twice
+        assert len(client.answers[stamp_to_ns(first.header.stamp)]) == 1
+        assert stamp_to_ns(second.header.stamp) not in client.answers
+    finally:
+        change(Transition.TRANSITION_ACTIVATE)
+    assert close(client.ask(second), episode[1][2])  # active again: the stack continues where it was
+
+
 def test_frames_that_all_carry_one_stamp_are_each_pushed_not_taken_for_resends(head, episode):
     """A publisher that never sets header.stamp (every frame stamped the same): equal stamps with other
     bytes are new frames, answered from the pushed stack (and counted as repeated_stamps); only the same

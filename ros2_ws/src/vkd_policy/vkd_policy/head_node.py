@@ -201,6 +201,14 @@ def episode_of(frame_id: str) -> str | None:
     return f"{match[1]}/{match[2]}" if match else None
 
 
+def resend_key(msg: Image | CompressedImage) -> tuple:
+    """What a resend repeats exactly: frame id, layout (encoding, size, step; a compressed frame's
+    format) and bytes."""
+    if isinstance(msg, CompressedImage):
+        return msg.header.frame_id, msg.format, msg.data
+    return msg.header.frame_id, msg.encoding, msg.height, msg.width, msg.step, msg.is_bigendian, msg.data
+
+
 def malformed_kind(error: Exception) -> str:
     """The kind a frame reader's ``ValueError`` names first (``vkd_env.images.KINDS``), else ``other``."""
     word = str(error).split(" ", 1)[0].rstrip(":")
@@ -218,8 +226,7 @@ class FrameStream:
         self.contract = contract
         self.timeout_ns = timeout_ns
         self.first = first  # the reason of this stream's first restart ("contract" after a swap)
-        self.last_id: str | None = None  # frame id and bytes of the last pushed frame (a resend repeats both)
-        self.last_data = None
+        self.last_key: tuple | None = None  # resend_key of the last pushed frame (a resend repeats it all)
         self.current: np.ndarray | None = None  # the stack after the last pushed frame
         self.last_stamp: int | None = None
         self.last_transport: str | None = None  # raw|compressed: the topic the last pushed frame came on
@@ -228,12 +235,13 @@ class FrameStream:
         self.reset_requested = False
         self._stack = FrameStack(contract)
 
-    def is_resend(self, stamp_ns: int, frame_id: str | None = None, data=None) -> bool:
-        """Whether a frame stamped ``stamp_ns`` is the last pushed frame sent again (with ``frame_id`` and
-        ``data`` given: also the same id and bytes, so a stream that never sets its stamps is not frozen)."""
+    def is_resend(self, stamp_ns: int, key: tuple | None = None) -> bool:
+        """Whether a frame stamped ``stamp_ns`` is the last pushed frame sent again (with its
+        :func:`resend_key` given: also the same id, layout and bytes, so a stream that never sets its
+        stamps is not frozen, and a copy with a broken header is read, and refused, as a new frame)."""
         if self.current is None or stamp_ns != self.last_stamp:
             return False
-        return frame_id is None or (frame_id == self.last_id and data == self.last_data)
+        return key is None or key == self.last_key
 
     def is_other_transport_copy(self, stamp_ns: int, transport: str) -> bool:
         """The last pushed frame arriving on the other topic (a publisher that sends raw and compressed,
@@ -261,11 +269,11 @@ class FrameStream:
         return None
 
     def push(self, frame: np.ndarray, stamp_ns: int, episode: str | None, layout: Layout, restart: bool,
-             transport: str = "raw", frame_id: str | None = None, data=None) -> np.ndarray:
+             transport: str = "raw", key: tuple | None = None) -> np.ndarray:
         """Add a converted frame (``restart``: pad the stack with it); the new uint8 [stack, H, W]."""
         self.current = self._stack.reset(frame) if restart else self._stack.push(frame)
         self.last_stamp, self.layout, self.reset_requested = stamp_ns, layout, False
-        self.last_transport, self.last_id, self.last_data = transport, frame_id, data
+        self.last_transport, self.last_key = transport, key
         if episode is not None:
             self.episode = episode
         return self.current
@@ -486,7 +494,8 @@ class HeadNode(ManagedNode):
         if self.stream is not None and self.stream.is_other_transport_copy(stamp, transport):
             self.counts["other_transport_copies"] += 1  # the same frame on the other topic: answered once already
             return
-        if self._serving() and self._stream().is_resend(stamp, msg.header.frame_id, msg.data):
+        key = resend_key(msg)
+        if self.active and self._stream().is_resend(stamp, key):
             self.counts["resends"] += 1  # the same id and bytes as the last pushed frame: its stack, not decoded again
             self._answer(self.stream.current, msg.header.stamp, start)
             return
@@ -521,7 +530,7 @@ class HeadNode(ManagedNode):
         if reason is not None:
             self._restarted(reason, stream.layout, layout)
         self._answer(stream.push(frame, stamp, episode, layout, restart=reason is not None, transport=transport,
-                                 frame_id=msg.header.frame_id, data=msg.data), msg.header.stamp, start)
+                                 key=key), msg.header.stamp, start)
 
     def _stream(self) -> FrameStream:
         """The frame stack for the serving policy's contract (a head with another contract starts a new one)."""

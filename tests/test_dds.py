@@ -29,6 +29,8 @@ def test_the_profile_is_set_only_where_nothing_else_decides(tmp_path):
     assert "cyclonedds" in use_vkd_profile(env, cwd=tmp_path) and PROFILE_VARS[0] not in env
     env = {"VKD_FASTDDS_PROFILE": "off"}
     assert "defaults" in use_vkd_profile(env, cwd=tmp_path) and PROFILE_VARS[0] not in env
+    env = {"FASTDDS_BUILTIN_TRANSPORTS": "UDPv4"}  # e.g. a container without a shared IPC namespace
+    assert "UDPv4" in use_vkd_profile(env, cwd=tmp_path) and PROFILE_VARS[0] not in env
     (tmp_path / "DEFAULT_FASTRTPS_PROFILES.xml").write_text("<profiles/>")  # Fast DDS loads this one itself
     env = {}
     assert "working directory" in use_vkd_profile(env, cwd=tmp_path) and env == {}
@@ -63,8 +65,13 @@ def shm_segments(pid: int) -> list[int]:
 @pytest.mark.ros
 @pytest.mark.parametrize("setting", ["vkd", "off"])
 def test_a_node_runs_with_4_mb_shared_memory_segments_unless_turned_off(procs, monkeypatch, setting):
-    monkeypatch.delenv(PROFILE_VARS[0], raising=False)  # the test process's own choice is not the node's
+    from vkd_train.launch.processes import private_domain
+
+    for var in (*PROFILE_VARS, "FASTDDS_BUILTIN_TRANSPORTS"):  # the test process's own choice is not the node's
+        monkeypatch.delenv(var, raising=False)
     monkeypatch.setenv("VKD_FASTDDS_PROFILE", "on" if setting == "vkd" else "off")
+    # a domain no other participant of this run is in: every segment the node maps is its own
+    monkeypatch.setenv("ROS_DOMAIN_ID", str(private_domain()))
     node = procs.python("from vkd_env.env_node import main; main()", env=dict(os.environ))
     deadline, sizes = time.monotonic() + 60, []
     while time.monotonic() < deadline and not sizes:
@@ -72,6 +79,8 @@ def test_a_node_runs_with_4_mb_shared_memory_segments_unless_turned_off(procs, m
         time.sleep(0.2)
         sizes = shm_segments(node.pid)
     assert sizes, f"no Fast DDS segment mapped after 60 s\n{procs.log(node)}"
+    time.sleep(1.0)  # rmw's own transports come up too (ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST adds a default one)
+    sizes = shm_segments(node.pid)
     if setting == "vkd":
         assert max(sizes) >= SEGMENT, sizes
     else:

@@ -270,6 +270,9 @@ def run_node(name: str, make: Callable, args: list[str] | None = None, serve: Ca
         rclpy.try_shutdown()
         ignore_stop_signals()
         return 2
+    from vkd_env import dds
+
+    node.get_logger().debug(f"DDS: {dds.applied}")
     code = 0
     try:
         if serve is None:

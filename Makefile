@@ -6,7 +6,8 @@ PYTHON ?= python3
 VENV   := .venv
 PY     := $(VENV)/bin/python
 WS     := ros2_ws
-# pytest-xdist workers of `make test`; each takes whole test files (--dist loadfile), each its own ROS domain
+# pytest-xdist workers of `make test`; each takes whole test files (--dist loadfile) in the order tests/conftest.py
+# sets (longest first; --no-loadscope-reorder keeps it), each with its own ROS domain
 TEST_WORKERS ?= 2
 PKGS   := vkd_env vkd_policy vkd_train
 PKG_META := $(foreach p,$(PKGS),$(WS)/src/$(p)/package.xml $(WS)/src/$(p)/setup.py $(WS)/src/$(p)/setup.cfg)
@@ -47,10 +48,10 @@ demo: setup
 	bash -c 'source $(VENV)/bin/activate && vkd demo'
 
 test: setup
-	bash -c 'source $(VENV)/bin/activate && python -m pytest -q -n $(TEST_WORKERS) --dist loadfile tests'
+	bash -c 'source $(VENV)/bin/activate && python -m pytest -q -n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder tests'
 
 test-fast: setup
-	bash -c 'source $(VENV)/bin/activate && python -m pytest -q -n $(TEST_WORKERS) --dist loadfile -m "not slow" tests'
+	bash -c 'source $(VENV)/bin/activate && python -m pytest -q -n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder -m "not slow" tests'
 
 clean:
 	rm -rf $(WS)/build $(WS)/install $(WS)/log

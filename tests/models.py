@@ -21,7 +21,7 @@ import fcntl
 import hashlib
 import io
 import os
-import tempfile
+import shutil
 from functools import lru_cache, wraps
 from pathlib import Path
 
@@ -47,8 +47,14 @@ def shipped_teacher(env: str, seed: int) -> Path:
 @lru_cache(maxsize=None)
 def _inputs_key() -> str:
     """A digest of everything a test model is made from: this file, the code of vkd_env and vkd_policy
-    (renderers, encoder, heads, simulators), the shipped teachers and the torch/numpy versions."""
-    digest = hashlib.sha256(f"{torch.__version__} {np.__version__}".encode())
+    (renderers, encoder, heads, simulators), the shipped teachers and the versions of the libraries that
+    run them (torch, numpy, gymnasium's dynamics, OpenCV's resize, pygame)."""
+    import cv2
+    import gymnasium
+    import pygame
+
+    versions = (torch.__version__, np.__version__, gymnasium.__version__, cv2.__version__, pygame.version.ver)
+    digest = hashlib.sha256(" ".join(versions).encode())
     src = ROOT / "ros2_ws" / "src"
     files = [Path(__file__), *sorted((ROOT / "models" / "teachers").glob("*.pt"))]
     for package in ("vkd_env/vkd_env", "vkd_policy/vkd_policy"):
@@ -58,26 +64,42 @@ def _inputs_key() -> str:
     return digest.hexdigest()[:20]
 
 
-CACHE = Path(tempfile.gettempdir()) / f"vkd-test-models-{os.getuid()}"
+#: On-disk cache of the fitted models: inside this checkout (ignored by git), one folder per key.
+CACHE = ROOT / ".pytest_cache" / "vkd-test-models"
+
+
+def _cache_folder() -> Path | None:
+    """This key's folder (made, older keys' folders removed), or None where the checkout is not writable."""
+    folder = CACHE / _inputs_key()
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        for old in CACHE.iterdir():
+            if old.is_dir() and old.name != folder.name:
+                shutil.rmtree(old, ignore_errors=True)
+    except OSError:
+        return None
+    return folder
 
 
 def _cached(make):
-    """``make(*args) -> bytes`` kept in this process and in ``CACHE`` under a key of its inputs
+    """``make(*args) -> bytes`` kept in this process and on disk under a key of its inputs
     (:func:`_inputs_key`), so the workers of one run, and later runs of the same code, fit each model
     once; a lock makes a second worker wait for the first one's result instead of fitting it again.
-    Writes are atomic (a rename), so a killed run leaves no half file."""
+    Writes are atomic (a rename), so a killed run leaves no half file; no writable checkout, no disk cache."""
     @lru_cache(maxsize=None)
     @wraps(make)
     def cached(*args) -> bytes:
-        CACHE.mkdir(mode=0o700, exist_ok=True)
-        name = hashlib.sha256(repr((make.__name__, args, _inputs_key())).encode()).hexdigest()[:24]
-        path = CACHE / f"{name}.pt"
-        with open(CACHE / f"{name}.lock", "w") as lock:
+        folder = _cache_folder()
+        if folder is None:
+            return make(*args)
+        name = hashlib.sha256(repr((make.__name__, args)).encode()).hexdigest()[:24]
+        path = folder / f"{name}.pt"
+        with open(folder / f"{name}.lock", "w") as lock:
             fcntl.flock(lock, fcntl.LOCK_EX)
             if path.is_file():
                 return path.read_bytes()
             data = make(*args)
-            tmp = CACHE / f"{name}.{os.getpid()}.tmp"
+            tmp = folder / f"{name}.{os.getpid()}.tmp"
             tmp.write_bytes(data)
             os.replace(tmp, path)
             return data

@@ -22,6 +22,8 @@ class StepTrace:
         self.observations: dict[int, list[str]] = {}  # stamp -> hashes of every copy published
         self.actions: dict[int, list[tuple[str, list[float], list[int]]]] = {}  # stamp -> (head, logits, buttons)
         self.transitions: list[tuple[int, int, int, float, int]] = []  # (stamp, episode, t, reward, applied action)
+        self.per_episode: dict[int, int] = {}  # episode -> transitions seen (count() without a pass over them all)
+        self.last_stamp: dict[int, int] = {}  # episode -> stamp of its latest transition
         node.create_subscription(Image, f"{prefix}/observation", self._on_obs, OBS_SUB_QOS)
         node.create_subscription(Joy, f"{prefix}/action", self._on_action, ACTION_QOS)
         node.create_subscription(JointState, f"{prefix}/transition", self._on_transition, EPISODE_SUB_QOS)
@@ -38,8 +40,23 @@ class StepTrace:
             (msg.header.frame_id, [float(x) for x in msg.axes], [int(b) for b in msg.buttons]))
 
     def _on_transition(self, msg: JointState) -> None:
-        self.transitions.append((stamp_to_ns(msg.header.stamp), int(msg.position[3]), int(msg.position[4]),
-                                 float(msg.position[0]), int(msg.velocity[0])))
+        stamp, episode = stamp_to_ns(msg.header.stamp), int(msg.position[3])
+        self.transitions.append((stamp, episode, int(msg.position[4]), float(msg.position[0]), int(msg.velocity[0])))
+        self.per_episode[episode] = self.per_episode.get(episode, 0) + 1
+        self.last_stamp[episode] = stamp
+
+    # cheap enough for a spin_until predicate, evaluated after every callback: steps() builds a record per
+    # step, and a predicate that grows with the run slows the listener until writers block on it
+    def count(self, episodes: range) -> int:
+        """How many transitions of ``episodes`` arrived."""
+        return sum(self.per_episode.get(k, 0) for k in episodes) if len(episodes) < 10**5 else sum(
+            n for k, n in self.per_episode.items() if k in episodes)
+
+    def last_answered(self, episodes: range) -> bool:
+        """Whether the latest transition of ``episodes`` has its answer here (one writer, in order: then so
+        has every earlier one)."""
+        latest = max((k for k in self.last_stamp if k in episodes), default=None)
+        return latest is not None and any(len(a[2]) == 1 for a in self.actions.get(self.last_stamp[latest], []))
 
     def steps(self, episodes: range | None = None) -> list[dict]:
         """One record per applied step of ``episodes`` (default all), in the order the env applied them."""
@@ -117,10 +134,10 @@ def ros_trace(env, head, teacher, ckpt, n: int, seed: int, env_params: dict | No
         loop.spin_until(lambda: {int(e["episode"]) for e in loop.episodes} >= set(episodes), 300, f"episodes {episodes}")
         lengths = {int(e["episode"]): int(e["length"]) for e in loop.episodes}
         total = sum(lengths[k] for k in episodes)
-        loop.spin_until(lambda: len(loop.attached.steps(episodes)) >= total, 120, "every transition")
+        loop.spin_until(lambda: loop.attached.count(episodes) >= total, 120, "every transition")
         # a step's answer and its transition travel on two topics: the last answers may still be on the way
         # (one writer, in order: once the last step's answer is here, every earlier one is)
-        loop.spin_until(lambda: loop.attached.steps(episodes)[-1]["action"] is not None, 10, "the last step's answer")
+        loop.spin_until(lambda: loop.attached.last_answered(episodes), 10, "the last step's answer")
         got = loop.attached.steps(episodes)
         answered = lambda: int(loop.diagnostics.get("vkd/head_node", {}).get("actions", 0))  # noqa: E731
         loop.spin_until(lambda: answered() >= total, 10, "head diagnostics counting every answer")  # 1 Hz

@@ -62,9 +62,9 @@ def _complete_episodes(loop, at_least: int) -> range:
     done = sorted(int(e["episode"]) for e in loop.episodes)
     episodes = range(first, done[-1] + 1)
     n = sum(int(e["length"]) for e in loop.episodes if int(e["episode"]) in episodes)
-    loop.spin_until(lambda: len(loop.attached.steps(episodes)) >= n, 120, "every transition")
+    loop.spin_until(lambda: loop.attached.count(episodes) >= n, 120, "every transition")
     # the answers travel apart from the transitions (one writer, in order): wait for the last step's
-    loop.spin_until(lambda: loop.attached.steps(episodes)[-1]["action"] is not None, 10, "the last step's answer")
+    loop.spin_until(lambda: loop.attached.last_answered(episodes), 10, "the last step's answer")
     return episodes
 
 
@@ -81,17 +81,18 @@ class Switching:
 
 def test_head_swapped_mid_episode_every_step_is_the_old_head_s_then_the_new_one_s(home, monkeypatch):
     loop = _loop(home, monkeypatch)
-    steps = lambda: loop.attached.steps(range(loop.first_episode, 10**6))  # noqa: E731
+    seen = lambda: loop.attached.count(range(loop.first_episode, 10**6))  # noqa: E731  (cheap: a spin predicate)
+    episodes_seen = lambda: len([k for k in loop.attached.per_episode if k >= loop.first_episode])  # noqa: E731
     try:
-        loop.spin_until(lambda: len(steps()) >= 40, 60, "40 steps of a whole episode")
+        loop.spin_until(lambda: seen() >= 40, 60, "40 steps of a whole episode")
         before = _env_counts(loop)
         setter = subprocess.Popen([ROS2, "param", "set", "/head_node", "head", "amplitude", "--timeout", "20"],
                                   env=loop.env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         loop.spin_until(lambda: setter.poll() is not None, 60, "ros2 param set")  # keep observing meanwhile
         assert setter.returncode == 0, setter.stdout.read()
-        swap_seen = len(steps())
-        loop.spin_until(lambda: len(steps()) >= swap_seen + 60, 60, "60 more steps")
-        episodes = _complete_episodes(loop, len({s["episode"] for s in steps()}) + 1)
+        swap_seen = seen()
+        loop.spin_until(lambda: seen() >= swap_seen + 60, 60, "60 more steps")
+        episodes = _complete_episodes(loop, episodes_seen() + 1)
         got = loop.attached.steps(episodes)
         counts = _env_counts(loop)
     finally:
@@ -111,9 +112,10 @@ def test_head_node_killed_and_restarted_the_env_waits_reports_the_pause_and_cont
     arrivals: list[float] = []
     # when each step arrives here: the pause as this listener saw it
     loop.node.create_subscription(JointState, "/vkd/transition", lambda m: arrivals.append(time.monotonic()), 1000)
-    steps = lambda: loop.attached.steps(range(loop.first_episode, 10**6))  # noqa: E731
+    seen = lambda: loop.attached.count(range(loop.first_episode, 10**6))  # noqa: E731  (cheap: a spin predicate)
+    episodes_seen = lambda: len([k for k in loop.attached.per_episode if k >= loop.first_episode])  # noqa: E731
     try:
-        loop.spin_until(lambda: len(steps()) >= 30, 60, "30 steps of a whole episode")
+        loop.spin_until(lambda: seen() >= 30, 60, "30 steps of a whole episode")
         before = _env_counts(loop)
         loop.kill(loop.head, signal.SIGKILL)  # the node itself, not only `ros2 run`
         loop.head.wait(timeout=10)
@@ -131,7 +133,7 @@ def test_head_node_killed_and_restarted_the_env_waits_reports_the_pause_and_cont
         # until it has seen 30 of its answers, so the logits after the restart are checked too
         loop.spin_until(lambda: len(loop.attached.actions) >= answered + 30, 90, "30 answers of the new head seen here")
         absence = min(t for t in arrivals if t > killed_at + 0.5) - last_before
-        episodes = _complete_episodes(loop, len({s["episode"] for s in steps()}) + 1)
+        episodes = _complete_episodes(loop, episodes_seen() + 1)
         got = loop.attached.steps(episodes)
         after = _env_counts(loop)
     finally:
@@ -190,7 +192,7 @@ def test_1000_malformed_messages_and_foreign_frames_change_no_step(home, monkeyp
         # a volatile writer's messages before discovery completes reach no one: wait for both readers
         loop.spin_until(lambda: junk_obs.get_subscription_count() >= 1 and junk_act.get_subscription_count() >= 1,
                         30, "the nodes to discover the injector")
-        loop.spin_until(lambda: len(loop.attached.steps(range(loop.first_episode, 10**6))) >= 10, 60, "a whole episode under way")
+        loop.spin_until(lambda: loop.attached.count(range(loop.first_episode, 10**6)) >= 10, 60, "a whole episode under way")
         before = _env_counts(loop)
         rng = np.random.default_rng(0)
         for k in range(1000):

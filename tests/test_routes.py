@@ -50,8 +50,8 @@ def one_episode(loop: RosLoop) -> tuple[range, list[dict]]:
     episodes = range(start, start + 1)
     loop.spin_until(lambda: any(int(e["episode"]) == start for e in loop.episodes), 120, f"episode {start}")
     length = next(int(e["length"]) for e in loop.episodes if int(e["episode"]) == start)
-    loop.spin_until(lambda: len(loop.attached.steps(episodes)) >= length, 120, "every transition")
-    loop.spin_until(lambda: loop.attached.steps(episodes)[-1]["action"] is not None, 10, "the last step's answer")
+    loop.spin_until(lambda: loop.attached.count(episodes) >= length, 120, "every transition")
+    loop.spin_until(lambda: loop.attached.last_answered(episodes), 10, "the last step's answer")
     return episodes, loop.attached.steps(episodes)
 
 
@@ -124,7 +124,7 @@ def test_1000_mixed_malformed_frames_unpaced_change_no_step_of_a_frames_loop():
         packed = loop.node.create_publisher(CompressedImage, IMAGE_TOPIC + COMPRESSED_SUFFIX, qos)
         loop.spin_until(lambda: raw.get_subscription_count() >= 1 and packed.get_subscription_count() >= 1, 30,
                         "the head to discover the injector")
-        loop.spin_until(lambda: len(loop.attached.steps(range(loop.first_episode, 10**6))) >= 5, 60, "the loop running")
+        loop.spin_until(lambda: loop.attached.count(range(loop.first_episode, 10**6)) >= 5, 60, "the loop running")
         for k in range(1000):
             msg = junk[k % len(junk)]
             msg.header.stamp.sec, msg.header.stamp.nanosec = 1, k  # stamps of no real frame
@@ -135,8 +135,8 @@ def test_1000_mixed_malformed_frames_unpaced_change_no_step_of_a_frames_loop():
         episodes = range(loop.first_episode, max(done | {loop.first_episode}) + 2)
         loop.spin_until(lambda: {int(e["episode"]) for e in loop.episodes} >= set(episodes), 120, f"episodes {episodes}")
         total = sum(int(e["length"]) for e in loop.episodes if int(e["episode"]) in episodes)
-        loop.spin_until(lambda: len(loop.attached.steps(episodes)) >= total, 120, "every transition")
-        loop.spin_until(lambda: loop.attached.steps(episodes)[-1]["action"] is not None, 10, "the last step's answer")
+        loop.spin_until(lambda: loop.attached.count(episodes) >= total, 120, "every transition")
+        loop.spin_until(lambda: loop.attached.last_answered(episodes), 10, "the last step's answer")
         got = loop.attached.steps(episodes)
         diag = dict(loop.diagnostics["vkd/head_node"])
         junk_answered = [st for st in loop.attached.actions if 1_000_000_000 <= st < 1_000_001_000]

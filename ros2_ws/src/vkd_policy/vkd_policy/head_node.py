@@ -72,7 +72,7 @@ from sensor_msgs.msg import CompressedImage, Image, Joy
 from std_srvs.srv import Trigger
 
 from vkd_env.contract import FrameStack, ObservationContract
-from vkd_env.envs import ENV_IDS
+from vkd_env.envs import spec
 from vkd_env.errors import VkdError
 from vkd_env.images import KINDS, compressed_to_array, image_to_array
 from vkd_env.spin import (ManagedNode, check_parameter_names, declare_checked, one_line, param_problem, publish_status,
@@ -167,14 +167,15 @@ def build_policy(cfg: dict):
             raise VkdError("device=cuda but no CUDA device is available", "use device:=cpu")
     from vkd_policy.policy import load_policy
 
-    n_actions = 2 if env == "cartpole" else 3
+    task = spec(env)  # the env's own id and action count, not a table of task names
+    n_actions = task.n_actions
     if head == "teacher":
         policy = load_policy(teacher, device=cfg["device"], expect_head="teacher", expect_actions=n_actions)
     else:
         policy = load_policy(head_path, teacher=teacher, backend=cfg["backend"], device=cfg["device"],
                              expect_head=head, expect_actions=n_actions)
-    if policy.metadata["env_id"] != ENV_IDS[env]:
-        raise VkdError(f"the checkpoint is for {policy.metadata['env_id']}, not {ENV_IDS[env]}", f"set env or use a {env} checkpoint")
+    if policy.metadata["env_id"] != task.id:
+        raise VkdError(f"the checkpoint is for {policy.metadata['env_id']}, not {task.id}", f"set env or use a {env} checkpoint")
     policy.readout = configure_readout(policy.head, cfg["shots"], cfg["noise"], cfg["device_model"], cfg["readout_seed"])
     return policy
 

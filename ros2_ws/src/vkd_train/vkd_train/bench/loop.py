@@ -13,9 +13,9 @@ depend on the weights); the teacher is the shipped one for ``--env``.
 them), ``rgb8`` (full-size renders from gymnasium's renderer), ``png`` (PNG-compressed mono8),
 ``jpeg`` (full-size renders JPEG-compressed at quality 95, read from the compressed topic only).
 Targets: stacked >= 0.6x in process; mono8 >= 0.9x stacked; rgb8 >= 100 steps/s with p99 <= 20 ms.
-Every route prints the mean return of the episodes that ended while it was measured: the lossless
-routes drive the same episodes as ``stacked``; JPEG is lossy, so its return is reported beside the
-lossless full-size route's, never claimed equal.
+Every route prints the mean return of the episodes that ended while it was measured (each route's
+own window). JPEG is lossy: its returns are compared with the lossless full-size route's over the
+same episode numbers (same seeds, same renderer), never claimed equal.
 
 ``--soak N`` runs N lockstep steps in one input mode and checks that no step was lost or repeated
 (env_node's counters) and that the resident memory of both nodes grew by less than 20 MB from step
@@ -117,7 +117,8 @@ def over_ros(env: str, head: str, teacher: Path, ckpt: Path | None, steps: int, 
         ended = [float(e["return"]) for e in loop.episodes if t0 <= e["_received"] <= t1]
         head_diag = dict(loop.diagnostics.get("vkd/head_node", {}))
         out = {"input": input, "steps_per_s": (s1 - s0) / (t1 - t0), "frame_to_action_p50_ms": float(diag["wait_p50_ms"]),
-               "frame_to_action_p99_ms": float(diag["wait_p99_ms"]), "returns": ended}
+               "frame_to_action_p99_ms": float(diag["wait_p99_ms"]), "returns": ended,
+               "episode_returns": {int(e["episode"]): float(e["return"]) for e in loop.episodes}}
         if soak:
             end = (_rss_mb(loop.env_proc), _rss_mb(loop.head))
             out.update(steps=s1 - s0, env_counts={k: int(diag[k]) for k in ("stale", "duplicate", "resent", "rematched",
@@ -216,8 +217,13 @@ def run(args: argparse.Namespace) -> int:
                   f"{q['frame_to_action_p99_ms']:.2f} ms (target <= 20): {'met' if ok else 'NOT met'}")
         if "jpeg" in by:
             j = by["jpeg"]["ros"]
-            ref = by.get("rgb8", by.get("stacked"))
-            versus = f" against {mean_return(ref['ros']['returns'])} lossless ({ref['ros']['input']})" if ref else ""
-            print(f"{head} jpeg (quality 95, lossy): {j['steps_per_s']:.0f} steps/s, return {mean_return(j['returns'])}"
-                  f"{versus}; not claimed equal")
+            ref = by.get("rgb8")  # the same renderer, so episode k has the same seed and start on both routes
+            if ref:
+                common = sorted(set(j["episode_returns"]) & set(ref["ros"]["episode_returns"]))
+                versus = (f"return {mean_return([j['episode_returns'][k] for k in common])} against "
+                          f"{mean_return([ref['ros']['episode_returns'][k] for k in common])} lossless rgb8 over the "
+                          "same episodes (seeds)")
+            else:
+                versus = f"return {mean_return(j['returns'])} (add --input rgb8 for the lossless comparison)"
+            print(f"{head} jpeg (quality 95, lossy): {j['steps_per_s']:.0f} steps/s, {versus}; not claimed equal")
     return 0

@@ -14,6 +14,7 @@ import json
 import time
 from pathlib import Path
 
+from vkd_env.envs import n_actions as actions_of
 from vkd_env.errors import VkdError
 
 
@@ -78,7 +79,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"  {head}: in-process check {r['final']:.1f} after {r['train_seconds']:.1f} s of training", flush=True)
     _step(3, total, f"deploy teacher, Angle and D8 with env_node + head_node, {args.deploy_episodes} episodes each")
     rows = []
-    n_actions = 2 if env == "cartpole" else 3
+    n_actions = actions_of(env)
     for name, head, ckpt in (("teacher", "teacher", None), ("Angle VQC (8Q)", "angle", out / "angle" / "final.pt"),
                              ("Classical (D8)", "d8", out / "d8" / "final.pt")):
         r = evaluate_over_ros(env, head, teacher, ckpt, episodes=args.deploy_episodes, seed=args.seed + 500,

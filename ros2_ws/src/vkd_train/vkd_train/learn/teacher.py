@@ -34,7 +34,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from vkd_env.envs import ENV_IDS, THRESHOLDS
+from vkd_env.envs import ENV_IDS, THRESHOLDS, n_actions as actions_of
 from vkd_env.errors import VkdError
 from vkd_env.vector import PixelBatch
 from vkd_policy.encoder import NatureCNN, state_sha256
@@ -239,7 +239,7 @@ def load_rounds(work: Path, rounds: int) -> tuple[list, list, list[int]]:
 
 
 def bootstrap(env: str, seed: int, teacher, work: Path, log: Log, rounds: int, updates: int) -> Student:
-    n_actions = 2 if env == "cartpole" else 3
+    n_actions = actions_of(env)
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     student = Student(n_actions)
@@ -344,7 +344,7 @@ def finetune(env: str, seed: int, student: Student, steps: int, log: Log, work: 
 def direct(env: str, seed: int, steps: int, log: Log, work: Path | None = None) -> Student:
     """Online visual RL from pixels: SB3 PPO CnnPolicy (NatureCNN, 512 features), resumable."""
     torch.manual_seed(seed)  # before the student exists: its initial weights (and their hash) follow the seed
-    student = Student(2 if env == "cartpole" else 3)
+    student = Student(actions_of(env))
     return finetune(env, seed, student, steps, log, work, stage="direct")
 
 

@@ -68,13 +68,17 @@ def _inputs_key() -> str:
 CACHE = ROOT / ".pytest_cache" / "vkd-test-models"
 
 
+@lru_cache(maxsize=None)
 def _cache_folder() -> Path | None:
-    """This key's folder (made, older keys' folders removed), or None where the checkout is not writable."""
+    """This key's folder (made; other keys' folders untouched for an hour removed, so a worker of a run
+    whose code was edited mid-run never deletes a folder in use), or None where the checkout is not writable."""
+    import time
+
     folder = CACHE / _inputs_key()
     try:
         folder.mkdir(parents=True, exist_ok=True)
         for old in CACHE.iterdir():
-            if old.is_dir() and old.name != folder.name:
+            if old.is_dir() and old.name != folder.name and time.time() - old.stat().st_mtime > 3600:
                 shutil.rmtree(old, ignore_errors=True)
     except OSError:
         return None

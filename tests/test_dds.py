@@ -22,6 +22,7 @@ NS = {"f": "http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles"}
 def test_the_profile_is_set_only_where_nothing_else_decides(tmp_path):
     env: dict[str, str] = {}
     assert "vkd's profile" in use_vkd_profile(env, cwd=tmp_path) and env == {PROFILE_VARS[0]: str(PROFILE)}
+    assert "vkd's profile" in use_vkd_profile(env, cwd=tmp_path) and env == {PROFILE_VARS[0]: str(PROFILE)}  # inherited
     for var in PROFILE_VARS:  # the user's own file, under either name, wins
         env = {var: "/etc/mine.xml"}
         assert "/etc/mine.xml" in use_vkd_profile(env, cwd=tmp_path) and env == {var: "/etc/mine.xml"}

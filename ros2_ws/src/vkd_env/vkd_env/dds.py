@@ -42,6 +42,8 @@ def _decide(environ: MutableMapping[str, str], cwd: Path | None) -> str:
     if rmw not in FAST_DDS_RMWS:
         return f"{rmw} with its own settings (vkd's profile is for Fast DDS)"
     for var in PROFILE_VARS:
+        if environ.get(var) == str(PROFILE):  # set by a vkd process that started this one
+            return f"Fast DDS with vkd's profile {PROFILE} (4 MB shared-memory segments, from {var})"
         if environ.get(var):
             return f"Fast DDS with the user's profile {environ[var]} ({var})"
     if environ.get("FASTDDS_BUILTIN_TRANSPORTS"):

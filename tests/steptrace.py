@@ -49,8 +49,7 @@ class StepTrace:
     # step, and a predicate that grows with the run slows the listener until writers block on it
     def count(self, episodes: range) -> int:
         """How many transitions of ``episodes`` arrived."""
-        return sum(self.per_episode.get(k, 0) for k in episodes) if len(episodes) < 10**5 else sum(
-            n for k, n in self.per_episode.items() if k in episodes)
+        return sum(n for k, n in self.per_episode.items() if k in episodes)
 
     def last_answered(self, episodes: range) -> bool:
         """Whether the latest transition of ``episodes`` has its answer here (one writer, in order: then so
@@ -120,6 +119,18 @@ def action_shares(steps: list[dict], n_actions: int) -> np.ndarray:
     return np.bincount([s["action"] for s in steps], minlength=n_actions) / max(1, len(steps))
 
 
+def whole_episodes(loop, episodes: range, timeout: float = 120) -> list[dict]:
+    """Wait until ``episodes`` have ended and every step of them is here with its answer; their steps."""
+    loop.spin_until(lambda: {int(e["episode"]) for e in loop.episodes} >= set(episodes), timeout, f"episodes {episodes}")
+    lengths = {int(e["episode"]): int(e["length"]) for e in loop.episodes}
+    total = sum(lengths[k] for k in episodes)
+    loop.spin_until(lambda: loop.attached.count(episodes) >= total, 120, "every transition")
+    # a step's answer and its transition travel on two topics: the last answers may still be on the way
+    # (one writer, in order: once the last step's answer is here, every earlier one is)
+    loop.spin_until(lambda: loop.attached.last_answered(episodes), 10, "the last step's answer")
+    return loop.attached.steps(episodes)
+
+
 def ros_trace(env, head, teacher, ckpt, n: int, seed: int, env_params: dict | None = None,
               head_params: dict | None = None, **loop_options):
     """The first ``n`` whole episodes over ROS that the listener saw from their first step on:
@@ -131,14 +142,8 @@ def ros_trace(env, head, teacher, ckpt, n: int, seed: int, env_params: dict | No
                    env_params={"resend_s": 60.0, **(env_params or {})}, head_params=head_params, **loop_options)
     episodes = range(loop.first_episode, loop.first_episode + n)
     try:
-        loop.spin_until(lambda: {int(e["episode"]) for e in loop.episodes} >= set(episodes), 300, f"episodes {episodes}")
-        lengths = {int(e["episode"]): int(e["length"]) for e in loop.episodes}
-        total = sum(lengths[k] for k in episodes)
-        loop.spin_until(lambda: loop.attached.count(episodes) >= total, 120, "every transition")
-        # a step's answer and its transition travel on two topics: the last answers may still be on the way
-        # (one writer, in order: once the last step's answer is here, every earlier one is)
-        loop.spin_until(lambda: loop.attached.last_answered(episodes), 10, "the last step's answer")
-        got = loop.attached.steps(episodes)
+        got = whole_episodes(loop, episodes, 300)
+        total = len(got)
         answered = lambda: int(loop.diagnostics.get("vkd/head_node", {}).get("actions", 0))  # noqa: E731
         loop.spin_until(lambda: answered() >= total, 10, "head diagnostics counting every answer")  # 1 Hz
         return episodes, got, list(loop.episodes), dict(loop.diagnostics["vkd/head_node"])

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import pytest
 
-from steptrace import StepTrace, action_shares, assert_same_steps
+from steptrace import StepTrace, action_shares, assert_same_steps, whole_episodes
 from vkd_policy import load_policy, paths
 from vkd_train.launch.ros_eval import RosLoop
 from vkd_train.learn.evaluation import trace
@@ -48,11 +48,7 @@ def one_episode(loop: RosLoop) -> tuple[range, list[dict]]:
     """Abandon the episode under way (vkd/reset) and trace the next one whole, every answer included."""
     start = loop.restart_episode()
     episodes = range(start, start + 1)
-    loop.spin_until(lambda: any(int(e["episode"]) == start for e in loop.episodes), 120, f"episode {start}")
-    length = next(int(e["length"]) for e in loop.episodes if int(e["episode"]) == start)
-    loop.spin_until(lambda: loop.attached.count(episodes) >= length, 120, "every transition")
-    loop.spin_until(lambda: loop.attached.last_answered(episodes), 10, "the last step's answer")
-    return episodes, loop.attached.steps(episodes)
+    return episodes, whole_episodes(loop, episodes)
 
 
 @pytest.mark.parametrize("route", list(ROUTES))

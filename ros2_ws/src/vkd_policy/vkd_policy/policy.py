@@ -2,7 +2,8 @@
 
 ``load_policy(path)`` takes a teacher checkpoint (encoder + teacher head) or a distilled head
 checkpoint (composed with its teacher's frozen encoder: ``teacher=`` or the path recorded in the
-head's metadata). The result has ``logits(obs)`` and ``act(obs)`` for uint8 observations
+head's metadata). A checkpoint that carries its own encoder (a teacher, or a head from ``vkd finetune
+--unfreeze-last``) always uses that one; ``teacher=`` is then not needed. The result has ``logits(obs)`` and ``act(obs)`` for uint8 observations
 [B, 4, 84, 84] (a single [4, 84, 84] observation is accepted too).
 """
 from __future__ import annotations
@@ -79,7 +80,7 @@ def load_policy(path: str | Path, teacher: str | Path | None = None, backend: st
     if expect_actions is not None and int(meta["n_actions"]) != expect_actions:
         raise VkdError(f"{path} has {meta['n_actions']} actions, the environment has {expect_actions}",
                        "use a checkpoint trained for this environment")
-    if ckpt.encoder is not None and teacher is None:
+    if ckpt.encoder is not None:  # a teacher, or a head fine-tuned with its encoder (vkd finetune --unfreeze-last)
         encoder = _encoder_from(ckpt)
     else:
         if teacher is None and not meta.get("teacher"):

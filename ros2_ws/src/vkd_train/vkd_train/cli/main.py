@@ -199,6 +199,38 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--force", action="store_true", help="replace an existing result in --out")
     p.set_defaults(func=_target("vkd_train.learn.distill:run"))
 
+    p = sub.add_parser("finetune", help="on-policy PPO from a distilled head (the warm start), resumable",
+                       description="PPO in the pixel env of a student whose actor is the teacher's frozen encoder + a head "
+                       "(a `vkd distill` checkpoint, or --random-head for a fresh one) and whose critic is a small MLP on the "
+                       "frozen features. Prints the return before and after; writes OUT/final.pt (servable by head_node), "
+                       "OUT/best.pt, OUT/result.json (the return curve). Rerun the same command to resume after an interruption.")
+    p.add_argument("--student", default=None, help="the warm start: a head checkpoint written by `vkd distill`")
+    p.add_argument("--random-head", choices=HEADS, default=None, help="instead: a freshly initialised head of this kind (needs --teacher)")
+    p.add_argument("--teacher", default=None, help="teacher checkpoint (default: the one the student names)")
+    p.add_argument("--env", choices=ENVS, required=True, help="pixel environment (must be the checkpoint's)")
+    p.add_argument("--steps", type=POSITIVE_INT, default=50_000,
+                   help="env steps of PPO, rounded up to whole chunks (default 50000)")
+    p.add_argument("--out", required=True, help="output directory (work files in OUT/work/, for resuming)")
+    _seed(p)
+    p.add_argument("--unfreeze-last", action="store_true", help="also train the encoder's last linear layer (partially end-to-end)")
+    p.add_argument("--n-envs", type=POSITIVE_INT, default=None, help="parallel env slots (default 8)")
+    p.add_argument("--n-steps", type=POSITIVE_INT, default=None, help="steps per slot per PPO update (default 128)")
+    p.add_argument("--epochs", type=POSITIVE_INT, default=None, help="PPO epochs per update (default 4)")
+    p.add_argument("--minibatch", type=POSITIVE_INT, default=None, help="samples per Adam step (default 256)")
+    p.add_argument("--lr", type=POSITIVE, default=None, help="Adam learning rate of the actor's classical layers (default 3e-4)")
+    p.add_argument("--lr-circuit", type=POSITIVE, default=None, help="... of a VQC's angles and read-out (default 3e-3)")
+    p.add_argument("--lr-critic", type=POSITIVE, default=None, help="... of the critic (default 1e-3)")
+    p.add_argument("--ent-coef", type=_number(float, 0, "at least 0"), default=None, help="entropy bonus (default 0)")
+    p.add_argument("--critic-warmup", type=COUNT, default=None, help="first N updates train only the critic (default 2)")
+    p.add_argument("--chunk", type=POSITIVE_INT, default=None, help="updates per chunk: fresh episodes, a saved state, "
+                   "a curve point (default 5)")
+    p.add_argument("--eval-episodes", type=POSITIVE_INT, default=None, help="episodes per curve point (default 20)")
+    p.add_argument("--final-episodes", type=POSITIVE_INT, default=None, help="episodes of the final evaluation (default 100)")
+    p.add_argument("--eval-seed", type=COUNT, default=None, help="seed of evaluation episode 0 (default 1000000)")
+    p.add_argument("--threads", type=POSITIVE_INT, default=None, help="torch CPU threads (default 1)")
+    p.add_argument("--force", action="store_true", help="write the result again over a finished one (resuming its work files)")
+    p.set_defaults(func=_target("vkd_train.learn.finetune:run"))
+
     p = sub.add_parser("sweep", help="run a grid of distillations (resumable)",
                        description="Run every run of a grid (envs x teacher seeds x heads x budgets x replicas) "
                        "into one results folder. Rerun the same command to resume: finished runs are skipped, "

@@ -1,0 +1,175 @@
+"""``vkd finetune``: PPO from a distilled warm start (vkd_train.learn.finetune).
+
+What is checked, each able to fail:
+* GAE equals stable-baselines3's own ``RolloutBuffer.compute_returns_and_advantage`` on the same rollout;
+* the frozen encoder runs once per rollout sample (a hook on its convolutions counts the rows), never
+  again in PPO's epochs;
+* the same seed gives the same weights and curve; a run resumed after its first chunk gives exactly the
+  uninterrupted run's weights, curve and training returns;
+* a wrong env, a teacher whose encoder is not the head's, a work folder of another configuration and
+  both/neither of --student/--random-head are refused before any step (exit 2, no traceback);
+* PPO improves a randomly initialised head (the return rises on the fixed evaluation episodes);
+* over a real head_node, a checkpoint fine-tuned with ``--unfreeze-last`` (its own encoder) answers
+  every frame with the fine-tuned policy's logits, which are not the warm start's.
+"""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from vkd_env.errors import VkdError
+from vkd_policy import load_policy, paths
+from vkd_train.learn import finetune as ft
+
+VKD = [sys.executable, "-m", "vkd_train.cli"]
+ROS2 = str(Path(sys.executable).parent / "ros2")
+SMALL = {"n_envs": 4, "n_steps": 32, "chunk": 2, "epochs": 2, "minibatch": 64, "eval_episodes": 2, "final_episodes": 2,
+         "critic_warmup": 1}
+
+
+def _cfg(tmp: Path, env: str = "acrobot", head: str = "angle", steps: int = 512, **kw) -> dict:
+    cfg = {**ft.DEFAULTS, **SMALL, "env": env, "seed": 3, "steps": steps, "student": str(paths.default_head_path(env, head)),
+           "random_head": None, "teacher": None, "out": str(tmp)}
+    cfg.update(kw)
+    return cfg
+
+
+def _weights(out: Path) -> dict:
+    return torch.load(out / "final.pt", weights_only=True)["head"]
+
+
+def test_gae_equals_stable_baselines3s_rollout_buffer():
+    from gymnasium import spaces
+    from stable_baselines3.common.buffers import RolloutBuffer
+
+    rng = np.random.default_rng(0)
+    T, N = 9, 3
+    reward = rng.normal(size=(T, N)).astype(np.float32)
+    value = rng.normal(size=(T, N)).astype(np.float32)
+    done = (rng.random((T, N)) < 0.25).astype(np.float32)  # done[t]: the episode ended after step t
+    last = rng.normal(size=N).astype(np.float32)
+    buf = RolloutBuffer(T, spaces.Box(-1, 1, (1,)), spaces.Discrete(2), n_envs=N, gamma=0.97, gae_lambda=0.9)
+    for t in range(T):
+        start = np.ones(N, dtype=np.float32) if t == 0 else done[t - 1]
+        buf.add(np.zeros((N, 1), np.float32), np.zeros((N, 1)), reward[t], start, torch.as_tensor(value[t]),
+                torch.zeros(N))
+    buf.compute_returns_and_advantage(torch.as_tensor(last), done[-1])
+    adv, ret = ft.gae(*map(torch.as_tensor, (reward, value, done, last)), 0.97, 0.9)
+    np.testing.assert_allclose(adv.numpy(), buf.advantages, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(ret.numpy(), buf.returns, rtol=1e-5, atol=1e-5)
+
+
+def test_the_frozen_encoder_runs_once_per_rollout_sample(tmp_path, monkeypatch):
+    rows = []
+    real = ft.load_student
+
+    def counted(cfg):
+        policy, source = real(cfg)
+        policy.encoder.cnn.register_forward_hook(lambda module, inputs, output: rows.append(len(output)))
+        return policy, source
+
+    monkeypatch.setattr(ft, "load_student", counted)
+    # evaluation encodes its own episodes: leave it out of the count (its return is not checked here)
+    monkeypatch.setattr(ft, "evaluate", lambda *a, **k: {"mean": 0.0, "std": 0.0, "returns": []})
+    # CartPole's shipped head keeps the pole up far longer than 32 steps: no time-limit truncation,
+    # whose last observation would be encoded once more for its value
+    cfg = _cfg(tmp_path, env="cartpole", head="d8", steps=4 * 32 * 2 * 2, epochs=4)
+    r = ft.finetune(cfg, progress=False)
+    chunks, n, T, U = 2, cfg["n_envs"], cfg["n_steps"], cfg["chunk"]
+    assert r["env_steps"] == chunks * U * n * T
+    # per chunk: the first observations of every slot, then each step's next observations
+    assert sum(rows) == chunks * (n + U * n * T), f"{sum(rows)} encoder rows for {r['env_steps']} samples"
+
+
+def test_same_seed_same_numbers_and_a_resumed_run_equals_an_uninterrupted_one(tmp_path):
+    a = ft.finetune(_cfg(tmp_path / "a"), progress=False)
+    b = ft.finetune(_cfg(tmp_path / "b"), progress=False)
+    assert a["curve"] == b["curve"] and a["train_returns"] == b["train_returns"]
+    for k, v in _weights(tmp_path / "a").items():
+        assert torch.equal(v, _weights(tmp_path / "b")[k]), k
+    start = load_policy(paths.default_head_path("acrobot", "angle"), teacher=paths.default_teacher_path("acrobot"))
+    assert any(not torch.equal(v, start.head.state_dict()[k]) for k, v in _weights(tmp_path / "a").items()), \
+        "PPO changed nothing"
+    # interrupted after its first chunk: the second chunk's state and the result never written
+    work = tmp_path / "b" / "work"
+    (work / "chunk2.pt").unlink()
+    (tmp_path / "b" / "result.json").unlink()
+    (tmp_path / "b" / "final.pt").unlink()
+    c = ft.finetune(_cfg(tmp_path / "b"), progress=False)
+    assert c["curve"] == a["curve"] and c["train_returns"] == a["train_returns"] and c["stats"] == a["stats"]
+    for k, v in _weights(tmp_path / "a").items():
+        assert torch.equal(v, _weights(tmp_path / "b")[k]), k
+    # another seed is another run
+    d = ft.finetune(_cfg(tmp_path / "d", seed=4), progress=False)
+    assert d["train_returns"] != a["train_returns"]
+
+
+def test_bad_starts_are_refused_before_any_step(tmp_path):
+    def vkd(*args):
+        return subprocess.run([*VKD, "finetune", *args], capture_output=True, text=True, timeout=120)
+
+    head = str(paths.default_head_path("acrobot", "angle"))
+    cases = [
+        (["--student", head, "--env", "cartpole"], "is for vkd/AcrobotPixels-v0, not vkd/CartPolePixels-v0"),
+        (["--student", head, "--env", "acrobot", "--teacher", "models/teachers/acrobot_seed1.pt"], "encoder mismatch"),
+        (["--student", head, "--random-head", "d8", "--env", "acrobot"], "exactly one of --student"),
+        (["--env", "acrobot"], "exactly one of --student"),
+        (["--random-head", "d8", "--env", "acrobot"], "--random-head needs --teacher"),
+        (["--student", "models/teachers/acrobot_seed0.pt", "--env", "acrobot"], "is a teacher checkpoint"),
+    ]
+    for args, message in cases:
+        out = tmp_path / "refused"
+        done = vkd(*args, "--steps", "64", "--out", str(out))
+        assert done.returncode == 2, done.stderr
+        assert message in done.stderr and "Traceback" not in done.stderr, done.stderr
+        assert not (out / "work" / "chunk1.pt").exists()
+    # a work folder of another configuration
+    ft.finetune(_cfg(tmp_path / "w", steps=256), progress=False)
+    with pytest.raises(VkdError, match="another configuration .*lr"):
+        ft.finetune(_cfg(tmp_path / "w", steps=256, lr=1e-3), progress=False)
+    with pytest.raises(VkdError, match="another configuration .*student_sha256"):
+        ft.finetune(_cfg(tmp_path / "w", steps=256, student=str(paths.default_head_path("acrobot", "d8")), head="d8"),
+                    progress=False)
+
+
+@pytest.mark.slow
+def test_ppo_improves_a_random_head(tmp_path):
+    cfg = {**ft.DEFAULTS, "env": "cartpole", "seed": 0, "steps": 12_000, "student": None, "random_head": "d8",
+           "teacher": str(paths.default_teacher_path("cartpole")), "out": str(tmp_path), "eval_episodes": 10,
+           "final_episodes": 10, "chunk": 3}
+    r = ft.finetune(cfg, progress=False)
+    start, last = r["curve"][0]["mean"], max(e["mean"] for e in r["curve"][1:])
+    assert last > start + 50, r["curve"]
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_head_node_serves_a_checkpoint_finetuned_with_its_last_encoder_layer(procs, tmp_path):
+    from test_head_node import HeadClient
+    from test_head_readout import _frames
+
+    out = tmp_path / "tuned"
+    ft.finetune(_cfg(out, env="cartpole", head="angle", steps=512, unfreeze_last=True, lr=3e-3), progress=False)
+    tuned = load_policy(out / "final.pt", teacher=paths.default_teacher_path("cartpole"))
+    start = load_policy(paths.default_head_path("cartpole", "angle"), teacher=paths.default_teacher_path("cartpole"))
+    assert tuned.metadata["encoder_sha256"] != start.metadata["encoder_sha256"]
+    assert json.loads(json.dumps(tuned.metadata))["teacher_encoder_sha256"] == start.metadata["encoder_sha256"]
+    frames = _frames(12)
+    assert not np.allclose(tuned.logits(np.stack(frames)), start.logits(np.stack(frames)), atol=1e-4)
+    procs.start([ROS2, "run", "vkd_policy", "head_node", "--ros-args", "-p", "head:=angle",
+                 "-p", f"head_checkpoint:={out / 'final.pt'}"])
+    client = HeadClient()
+    try:
+        for k, obs in enumerate(frames):
+            a = client.ask(obs, 1000 + k, timeout=60 if k == 0 else 20)
+            want = tuned.logits(obs[None])[0]
+            np.testing.assert_allclose(a.axes, want, rtol=0, atol=1e-5, err_msg=f"frame {k}")
+            assert list(a.buttons) == [int(np.argmax(want))]
+    finally:
+        client.close()

@@ -283,6 +283,15 @@ def build_parser() -> argparse.ArgumentParser:
     _json(q)
     _namespace(q)
     q.set_defaults(func=_target("vkd_train.bench.loop:run"))
+    q = bench.add_parser("finetune", help="vkd finetune's env steps/s: cached frozen features vs re-encoding every epoch")
+    q.add_argument("--env", choices=ENVS, default="cartpole", help="pixel environment (default cartpole)")
+    q.add_argument("--heads", nargs="+", choices=HEADS, default=["d8", "angle", "amplitude"],
+                   help="shipped heads to fine-tune (default d8 angle amplitude)")
+    q.add_argument("--steps", type=POSITIVE_INT, default=8192, help="env steps per route and head (default 8192)")
+    q.add_argument("--unfreeze-last", action="store_true", help="measure with the encoder's last layer trained too")
+    _seed(q)
+    _json(q)
+    q.set_defaults(func=_target("vkd_train.bench.finetune:run"))
     q = bench.add_parser("noise", help="VQC heads with shots and noise: fused vs PennyLane default.mixed and default.qubit(shots)")
     q.add_argument("--samples", type=POSITIVE_INT, default=1,
                    help="samples per head on default.mixed (seconds each; default 1); default.qubit with shots runs 10x as many")

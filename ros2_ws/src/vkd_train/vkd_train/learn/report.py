@@ -7,11 +7,17 @@ Reads every ``result.json`` under RESULTS_DIR and writes to DIR:
   paired test of each head against Classical D8 (same teachers: paired t-test on selected return);
 * ``table3.md`` / ``table3.csv``: head parameters, reduction vs D512 (%), training minutes (median),
   share of training time in the circuit simulation (%);
-* ``budget.png``: selected return against KD budget per head, the solved thresholds (475, -100)
-  drawn dashed; ``tradeoff.png``: selected return against parameter reduction;
-* ``report.md``: all of it on one page.
+* ``budget.md`` / ``budget.csv`` (when the runs hold reduced budgets): per env, head and budget the
+  mean return with a 95 % confidence interval over teachers x replicas (a cluster bootstrap: teachers
+  are resampled with all their replicas, since replicas of one teacher are not independent), the
+  smallest budget whose CI lies above the solved threshold, and the paper's three budget claims
+  tested one by one (:func:`claims`);
+* ``budget.png``: return against KD budget per head on a log axis, the CI as a band, the solved
+  thresholds (475, -100) dashed; ``tradeoff.png``: selected return against parameter reduction;
+* ``report.md``: all of it on one page, and what is missing when the runs fill no table.
 
-Full-budget rows are the runs whose budget is ``full``; the budget figure uses every budget.
+Full-budget rows are the runs whose budget is ``full``; the budget study uses every budget, the
+full-budget runs at their dataset size. Only the envs present get a panel.
 """
 from __future__ import annotations
 
@@ -71,13 +77,198 @@ def fmt(mean: float, sd: float, digits: int = 1) -> str:
     return f"{mean:.{digits}f} ± {sd:.{digits}f}"
 
 
+def _envs(rows: list[dict]) -> list[str]:
+    """The envs present, in the paper's order first."""
+    found = {r["env"] for r in rows}
+    return [e for e in ENV_LABELS if e in found] + sorted(found - set(ENV_LABELS))
+
+
+def cluster_ci(groups: dict, n: int = 10_000, seed: int = 0) -> tuple[float, float]:
+    """95 % bootstrap CI of the mean over ``{teacher: [values of its replicas]}``: teachers are
+    resampled with replacement, each bringing all its replicas; nan with fewer than 2 teachers."""
+    keys = sorted(groups)
+    if len(keys) < 2:
+        return float("nan"), float("nan")
+    rng = np.random.default_rng(seed)
+    sums = np.array([np.sum(groups[k]) for k in keys])
+    counts = np.array([len(groups[k]) for k in keys])
+    pick = rng.integers(len(keys), size=(n, len(keys)))
+    means = sums[pick].sum(1) / counts[pick].sum(1)
+    return float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))
+
+
+def _budget_of(r: dict):
+    return "full" if r["budget"] is None else int(r["budget"])
+
+
+def budget_table(rows: list[dict]) -> list[dict]:
+    """One row per (env, head, budget) of every head that has a reduced-budget run."""
+    heads = {(r["env"], r["head"]) for r in rows if r["budget"] is not None}
+    out = []
+    for env in _envs(rows):
+        for head in HEAD_ORDER:
+            if (env, head) not in heads:
+                continue
+            mine = [r for r in rows if r["env"] == env and r["head"] == head]
+            for b in sorted({_budget_of(r) for r in mine}, key=lambda b: float("inf") if b == "full" else b):
+                rs = [r for r in mine if _budget_of(r) == b]
+                vals = np.array([r["selected"] for r in rs])
+                groups = defaultdict(list)
+                for r in rs:
+                    groups[r["teacher_seed"]].append(r["selected"])
+                lo, hi = cluster_ci(groups)
+                out.append({"env": env, "head": head, "budget": b,
+                            "steps": float(np.mean([r["dataset"]["steps"] for r in rs])), "n": len(rs),
+                            "teachers": len(groups), "mean": float(vals.mean()),
+                            "sd": float(vals.std(ddof=1)) if len(rs) > 1 else 0.0, "ci_low": lo, "ci_high": hi,
+                            "above_threshold": bool(lo >= THRESHOLDS[env]) if not np.isnan(lo) else False,
+                            "solved_share": float((vals >= THRESHOLDS[env]).mean())})
+    return out
+
+
+def smallest_solved(bt: list[dict]) -> dict:
+    """``{(env, head): budget}``: the smallest budget whose CI lies above the threshold (None: none)."""
+    out = {}
+    for r in bt:
+        key = (r["env"], r["head"])
+        out.setdefault(key, None)
+        if r["above_threshold"] and out[key] is None:
+            out[key] = r["budget"]
+    return out
+
+
+def _widening(rows: list[dict], env: str, budget) -> tuple[float, float, int]:
+    """Mean of (amplitude - D8 at ``budget``) - (amplitude - D8 at full) over matching (teacher,
+    replica), and its one-sample t-test p; nan with fewer than 2 pairs."""
+    from scipy import stats
+
+    def by(head, b):
+        return {(r["teacher_seed"], r["replica"]): r["selected"] for r in rows
+                if r["env"] == env and r["head"] == head and _budget_of(r) == b}
+
+    a, d, af, df = by("amplitude", budget), by("d8", budget), by("amplitude", "full"), by("d8", "full")
+    keys = sorted(set(a) & set(d) & set(af) & set(df))
+    if len(keys) < 2:
+        return float("nan"), float("nan"), len(keys)
+    dd = np.array([(a[k] - d[k]) - (af[k] - df[k]) for k in keys])
+    p = 1.0 if np.allclose(dd, dd[0]) else float(stats.ttest_1samp(dd, 0.0).pvalue)
+    return float(dd.mean()), p, len(keys)
+
+
+def _label(b) -> str:
+    return "full" if b == "full" else (f"{b // 1000}k" if b % 1000 == 0 else str(b))
+
+
+def claims(rows: list[dict], bt: list[dict]) -> list[dict]:
+    """The paper's budget claims, per env, each with a verdict (holds / partly / does not hold /
+    untested) and the numbers behind it:
+
+    1. *Amplitude VQC is viable but data-hungry*: viable = its full-budget CI above the threshold;
+       data-hungry = it needs a larger budget than Classical D8 to get its CI above the threshold,
+       or its gap to D8 widens significantly from the full to the smallest budget (the paired
+       difference (amplitude - D8) at the smallest budget minus the same at the full budget, over
+       matching teachers and replicas: negative with p < 0.05, one-sample t-test). A constant
+       offset at every budget is not data hunger.
+    2. *Angle VQC is more variable at low budgets*: its SD over teachers x replicas exceeds D8's at
+       every budget below the full one's half, significantly (Brown-Forsythe, p < 0.05) at one at least.
+    3. *Classical D8 is insensitive to the budget*: its CI lies above the threshold at every budget and
+       its mean at no budget falls more than 5 % of |full-budget mean| (CartPole: 25) below the full-budget mean.
+    """
+    from scipy import stats
+
+    cell = {(r["env"], r["head"], r["budget"]): r for r in bt}
+    solved = smallest_solved(bt)
+    out = []
+    for env in _envs(rows):
+        budgets = sorted({r["budget"] for r in bt if r["env"] == env and r["budget"] != "full"})
+        if not budgets or not all((env, h, "full") in cell for h in ("d8",)):
+            continue
+        thr = THRESHOLDS[env]
+        full_steps = cell[(env, "d8", "full")]["steps"]
+        low = [b for b in budgets if b <= full_steps / 2]
+        order = budgets + ["full"]
+
+        def rank(b):
+            return len(order) if b is None else order.index(b)
+
+        # 1. amplitude
+        if (env, "amplitude", "full") in cell:
+            amp = cell[(env, "amplitude", "full")]
+            viable = amp["above_threshold"]
+            d, p, n = _widening(rows, env, budgets[0])
+            later = rank(solved.get((env, "amplitude"))) > rank(solved.get((env, "d8")))
+            widens = not np.isnan(p) and p < 0.05 and d < 0
+            hungry = later or widens
+            verdict = "holds" if viable and hungry else ("partly" if viable or hungry else "does not hold")
+            out.append({"env": env, "claim": "Amplitude VQC is viable but data-hungry", "verdict": verdict, "evidence":
+                        f"full-budget CI [{amp['ci_low']:.1f}, {amp['ci_high']:.1f}] {'above' if viable else 'not above'} {thr:g}; "
+                        f"smallest budget with CI above it: amplitude {_label(solved[(env, 'amplitude')]) if solved.get((env, 'amplitude')) is not None else 'none'}, "
+                        f"D8 {_label(solved[(env, 'd8')]) if solved.get((env, 'd8')) is not None else 'none'}; "
+                        f"gap to D8 at {_label(budgets[0])} minus at full: {d:+.1f} (paired over {n}, p = {p:.3g})"})
+        # 2. angle
+        if (env, "angle", "full") in cell and low:
+            parts, bigger, significant = [], True, False
+            for b in low:
+                a_vals = [r["selected"] for r in rows if r["env"] == env and r["head"] == "angle" and _budget_of(r) == b]
+                d_vals = [r["selected"] for r in rows if r["env"] == env and r["head"] == "d8" and _budget_of(r) == b]
+                if len(a_vals) < 2 or len(d_vals) < 2:
+                    continue
+                sa, sd = float(np.std(a_vals, ddof=1)), float(np.std(d_vals, ddof=1))
+                p = 1.0 if np.allclose(a_vals, a_vals[0]) and np.allclose(d_vals, d_vals[0]) else \
+                    float(stats.levene(a_vals, d_vals, center="median").pvalue)
+                bigger &= sa > sd
+                significant |= sa > sd and p < 0.05
+                parts.append(f"{_label(b)}: SD {sa:.1f} vs {sd:.1f} (p = {p:.3g})")
+            verdict = "holds" if bigger and significant else ("partly" if bigger or significant else "does not hold")
+            out.append({"env": env, "claim": "Angle VQC is more variable at low budgets", "verdict": verdict,
+                        "evidence": "angle vs D8, " + "; ".join(parts)})
+        # 3. D8
+        full = cell[(env, "d8", "full")]
+        drops = {b: full["mean"] - cell[(env, "d8", b)]["mean"] for b in budgets if (env, "d8", b) in cell}
+        allowed = 0.05 * abs(full["mean"])
+        every = all(cell[(env, "d8", b)]["above_threshold"] for b in drops)
+        worst = max(drops, key=drops.get)
+        small = drops[worst] <= allowed
+        verdict = "holds" if every and small else ("partly" if every or small else "does not hold")
+        out.append({"env": env, "claim": "Classical D8 is insensitive to the budget", "verdict": verdict, "evidence":
+                    f"CI above {thr:g} at {'every budget' if every else 'not every budget'} (smallest: "
+                    f"{_label(solved[(env, 'd8')]) if solved.get((env, 'd8')) is not None else 'none'}); largest drop from the full budget's "
+                    f"{full['mean']:.1f}: {drops[worst]:.1f} at {_label(worst)} (allowed {allowed:.1f})"})
+    return out
+
+
+def markdown_budget(bt: list[dict]) -> str:
+    lines = ["| Environment | Variant | Budget | Steps (mean) | n | Return (mean ± SD) | 95% CI (teachers × replicas) | Above threshold |",
+             "|---|---|---|---|---|---|---|---|"]
+    for r in bt:
+        ci = "—" if np.isnan(r["ci_low"]) else f"[{r['ci_low']:.1f}, {r['ci_high']:.1f}]"
+        lines.append(f"| {ENV_LABELS.get(r['env'], r['env'])} | {LABELS[r['head']]} | {_label(r['budget'])} | {r['steps']:.0f} | "
+                     f"{r['n']} | {fmt(r['mean'], r['sd'])} | {ci} | {'yes' if r['above_threshold'] else 'no'} |")
+    return "\n".join(lines)
+
+
+def markdown_smallest(bt: list[dict]) -> str:
+    solved = smallest_solved(bt)
+    lines = ["| Environment | Variant | Smallest budget with CI above threshold |", "|---|---|---|"]
+    for (env, head), b in solved.items():
+        lines.append(f"| {ENV_LABELS.get(env, env)} | {LABELS[head]} | {'none' if b is None else _label(b)} |")
+    return "\n".join(lines)
+
+
+def markdown_claims(cl: list[dict]) -> str:
+    lines = ["| Environment | Claim (the paper) | Here | Numbers |", "|---|---|---|---|"]
+    for c in cl:
+        lines.append(f"| {ENV_LABELS.get(c['env'], c['env'])} | {c['claim']} | **{c['verdict']}** | {c['evidence']} |")
+    return "\n".join(lines)
+
+
 def tables(rows: list[dict]) -> tuple[list[dict], list[dict]]:
     full = [r for r in rows if r["budget"] is None]
     by = defaultdict(list)
     for r in full:
         by[(r["env"], r["head"])].append(r)
     t2, t3 = [], []
-    for env in ("cartpole", "acrobot"):
+    for env in _envs(rows):
         d8 = {(r["teacher_seed"], r["replica"]): r["selected"] for r in by.get((env, "d8"), [])}
         for head in HEAD_ORDER:
             rs = by.get((env, head))
@@ -130,57 +321,72 @@ def markdown_t3(t3: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def figures(rows: list[dict], t2: list[dict], out: Path) -> list[str]:
+def _panels(plt, envs: list[str]):
+    fig, axes = plt.subplots(1, len(envs), figsize=(5.5 * len(envs), 4), squeeze=False)
+    return fig, list(axes[0])
+
+
+def figures(rows: list[dict], t2: list[dict], bt: list[dict], out: Path) -> list[str]:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     made = []
-    budget_heads = {r["head"] for r in rows if r["budget"] is not None}
-    # the budget curves: every reduced budget, and the full-budget runs at their dataset size
-    budgets = [r if r["budget"] is not None else {**r, "budget": r["dataset"]["steps"]}
-               for r in rows if r["head"] in budget_heads]
-    if budgets:
-        fig, axes = plt.subplots(1, 2, figsize=(11, 4))
-        for ax, env in zip(axes, ("cartpole", "acrobot")):
+    if bt:
+        envs = [e for e in _envs(rows) if any(r["env"] == e for r in bt)]
+        fig, axes = _panels(plt, envs)
+        for ax, env in zip(axes, envs):
+            ticks = {}
             for head in HEAD_ORDER:
-                pts = defaultdict(list)
-                for r in budgets:
-                    if r["env"] == env and r["head"] == head:
-                        pts[round(r["budget"], -3)].append(r["selected"])
-                if pts:
-                    xs = sorted(pts)
-                    ax.errorbar([x / 1000 for x in xs], [np.mean(pts[x]) for x in xs], yerr=[np.std(pts[x]) for x in xs],
-                                marker="o", capsize=3, label=LABELS[head])
+                pts = [r for r in bt if r["env"] == env and r["head"] == head]
+                if not pts:
+                    continue
+                xs = [r["steps"] for r in pts]
+                line = ax.plot(xs, [r["mean"] for r in pts], marker="o", label=LABELS[head])[0]
+                if not any(np.isnan(r["ci_low"]) for r in pts):
+                    ax.fill_between(xs, [r["ci_low"] for r in pts], [r["ci_high"] for r in pts], alpha=0.2,
+                                    color=line.get_color(), lw=0)
+                for r in pts:
+                    ticks.setdefault(_label(r["budget"]), r["steps"])
             ax.axhline(THRESHOLDS[env], ls="--", color="grey", lw=1, label=f"solved ({THRESHOLDS[env]:g})")
-            ax.set_title(ENV_LABELS[env])
-            ax.set_xlabel("KD budget (thousand steps)")
-            ax.set_ylabel("selected return")
-            if ax.get_legend_handles_labels()[0]:
-                ax.legend(fontsize=8)
+            ax.set_xscale("log")
+            ax.set_xticks(list(ticks.values()))
+            ax.set_xticklabels(list(ticks))
+            ax.minorticks_off()
+            ax.set_title(ENV_LABELS.get(env, env))
+            ax.set_xlabel("KD budget (recorded steps, log scale; 'full': the whole bag)")
+            ax.set_ylabel("return (mean, 95 % CI over teachers × replicas)")
+            ax.legend(fontsize=8)
         fig.tight_layout()
         fig.savefig(out / "budget.png", dpi=120)
         plt.close(fig)
         made.append("budget.png")
     if t2:
-        fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+        envs = [e for e in _envs(rows) if any(r["env"] == e for r in t2)]
+        fig, axes = _panels(plt, envs)
         red = {(r["env"], r["head"]): r["reduction_vs_d512"] for r in rows}
-        for ax, env in zip(axes, ("cartpole", "acrobot")):
+        for ax, env in zip(axes, envs):
             for r in [x for x in t2 if x["env"] == env]:
                 ax.errorbar(red[(env, r["head"])], r["selected_mean"], yerr=r["selected_sd"], marker="o", capsize=3,
                             label=LABELS[r["head"]])
             ax.axhline(THRESHOLDS[env], ls="--", color="grey", lw=1)
-            ax.set_title(ENV_LABELS[env])
+            ax.set_title(ENV_LABELS.get(env, env))
             ax.set_xlabel("trainable head parameter reduction vs D512 (%)")
             ax.set_ylabel("selected return")
-            if ax.get_legend_handles_labels()[0]:
-                ax.legend(fontsize=8)
+            ax.legend(fontsize=8)
         fig.tight_layout()
         fig.savefig(out / "tradeoff.png", dpi=120)
         plt.close(fig)
         made.append("tradeoff.png")
     return made
+
+
+def _scope(rows: list[dict]) -> str:
+    budgets = sorted({_budget_of(r) for r in rows}, key=lambda b: float("inf") if b == "full" else b)
+    return (f"envs {', '.join(_envs(rows))}; heads {', '.join(h for h in HEAD_ORDER if any(r['head'] == h for r in rows))}; "
+            f"teachers {len({(r['env'], r['teacher_seed']) for r in rows})}; budgets {', '.join(map(_label, budgets))}; "
+            f"replicas {len({r['replica'] for r in rows})}")
 
 
 def report(root: str | Path, out: str | Path) -> dict:
@@ -192,25 +398,65 @@ def report(root: str | Path, out: str | Path) -> dict:
         raise VkdError(f"no result.json under {root}", "run `vkd sweep CONFIG` (or `vkd distill`) first")
     out.mkdir(parents=True, exist_ok=True)
     t2, t3 = tables(rows)
-    _write_csv(out / "table2.csv", t2)
-    _write_csv(out / "table3.csv", t3)
-    (out / "table2.md").write_text(markdown_t2(t2) + "\n")
-    (out / "table3.md").write_text(markdown_t3(t3) + "\n")
-    pics = figures(rows, t2, out)
-    page = ["# vkd results", "", f"From {len(rows)} runs under `{root}`.", "", "## Main comparison (full budget)", "",
-            markdown_t2(t2), "", "Mean ± SD over teacher seeds × replicas; 95 % CI: bootstrap of the mean (10 000 resamples); "
-            "p: paired t-test of selected return against Classical (D8) with the same teachers.", "",
-            "## Computational trade-offs", "", markdown_t3(t3), ""]
+    bt = budget_table(rows)
+    cl = claims(rows, bt)
+    written, missing = [], []
+    if t2:
+        _write_csv(out / "table2.csv", t2)
+        _write_csv(out / "table3.csv", t3)
+        (out / "table2.md").write_text(markdown_t2(t2) + "\n")
+        (out / "table3.md").write_text(markdown_t3(t3) + "\n")
+        written += ["table2", "table3"]
+    else:
+        missing.append("Tables 2 and 3 need full-budget runs (budget `full` in the sweep config): none found")
+    if bt:
+        _write_csv(out / "budget.csv", bt)
+        (out / "budget.md").write_text(markdown_budget(bt) + "\n\n" + markdown_smallest(bt) + "\n\n"
+                                       + (markdown_claims(cl) if cl else "") + "\n")
+        written.append("budget")
+    else:
+        missing.append("the budget study needs runs at reduced budgets (e.g. `budgets: [1000, 4000, full]`): none found")
+    if bt and not cl:
+        missing.append("the budget claims need Classical D8 at the full budget and at reduced budgets")
+    pics = figures(rows, t2, bt, out)
+    page = ["# vkd results", "", f"From {len(rows)} runs under `{root}` ({_scope(rows)}).", ""]
+    if missing:
+        page += ["**Missing**: " + "; ".join(missing) + ".", ""]
+    if t2:
+        page += ["## Main comparison (full budget)", "", markdown_t2(t2), "",
+                 "Mean ± SD over teacher seeds × replicas; 95 % CI: bootstrap of the mean (10 000 resamples); "
+                 "p: paired t-test of selected return against Classical (D8) with the same teachers.", "",
+                 "## Computational trade-offs", "", markdown_t3(t3), ""]
+    if bt:
+        page += ["## Budget study", "", markdown_budget(bt), "",
+                 "95 % CI: cluster bootstrap over teachers (each resampled teacher brings all its replicas), 10 000 "
+                 "resamples. 'Above threshold': the CI's lower end is at or above the solved threshold.", "",
+                 markdown_smallest(bt), ""]
+        if cl:
+            page += ["### The paper's budget claims, tested", "", markdown_claims(cl), "",
+                     "The tests are defined in `vkd_train.learn.report.claims`.", ""]
     page += [f"![{p}]({p})" for p in pics]
     (out / "report.md").write_text("\n".join(page) + "\n")
-    return {"runs": len(rows), "table2": t2, "table3": t3, "figures": pics}
+    return {"runs": len(rows), "table2": t2, "table3": t3, "budget": bt, "claims": cl, "figures": pics,
+            "written": written, "missing": missing, "scope": _scope(rows)}
 
 
 def run(args: argparse.Namespace) -> int:
     r = report(args.results_dir, args.out)
-    print(markdown_t2(r["table2"]))
-    print()
-    print(markdown_t3(r["table3"]))
-    print(f"\nwrote {args.out}/report.md, table2/3 (.md, .csv) and {', '.join(r['figures']) or 'no figures'} "
-          f"from {r['runs']} runs")
+    if r["table2"]:
+        print(markdown_t2(r["table2"]))
+        print()
+        print(markdown_t3(r["table3"]))
+        print()
+    if r["budget"]:
+        print(markdown_smallest(r["budget"]))
+        print()
+        if r["claims"]:
+            print(markdown_claims(r["claims"]))
+            print()
+    for m in r["missing"]:
+        print(f"missing: {m}")
+    tables_ = ", ".join(f"{t} (.md, .csv)" for t in r["written"]) or "no tables"
+    print(f"wrote {args.out}/report.md, {tables_} and {', '.join(r['figures']) or 'no figures'} from {r['runs']} runs "
+          f"({r['scope']})")
     return 0

@@ -1,0 +1,121 @@
+"""``vkd report``: committed tables regenerate from their committed ``raw/``; missing inputs are named;
+the budget study's CI, smallest solved budget and the three claims decide as documented."""
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from vkd_train.learn import report as rp
+
+ROOT = Path(__file__).resolve().parents[1]
+VKD = [sys.executable, "-m", "vkd_train.cli"]
+#: every committed results folder with its raw results: (folder, the files regenerated from raw/)
+COMMITTED = [(ROOT / "docs/results", ("table2.md", "table3.md", "table2.csv", "table3.csv", "budget.md", "budget.csv"))]
+if (ROOT / "docs/results/budget/raw").is_dir():
+    COMMITTED.append((ROOT / "docs/results/budget", ("table2.md", "table2.csv", "budget.md", "budget.csv")))
+
+
+@pytest.mark.parametrize("folder,files", COMMITTED, ids=[str(f.relative_to(ROOT)) for f, _ in COMMITTED])
+def test_the_committed_tables_regenerate_from_the_committed_raw_results(folder, files, tmp_path):
+    rp.report(folder / "raw", tmp_path)
+    for name in files:
+        assert (folder / name).is_file(), f"{folder / name} is not committed"
+        assert (tmp_path / name).read_text() == (folder / name).read_text(), \
+            f"{name} differs from what `vkd report {folder / 'raw'}` gives"
+
+
+def _copy_raw(tmp: Path, keep) -> Path:
+    out = tmp / "raw"
+    for f in (ROOT / "docs/results/raw").rglob("result.json"):
+        if keep(f):
+            dst = out / f.relative_to(ROOT / "docs/results/raw")
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy(f, dst)
+    return out
+
+
+def test_a_report_without_full_budget_runs_says_so_and_writes_no_empty_table(tmp_path):
+    raw = _copy_raw(tmp_path, lambda f: "budget16000" in f.parts)
+    done = subprocess.run([*VKD, "report", str(raw), "--out", str(tmp_path / "out")], capture_output=True, text=True,
+                          timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert "missing: Tables 2 and 3 need full-budget runs" in done.stdout
+    assert not (tmp_path / "out/table2.csv").exists() and not (tmp_path / "out/table2.md").exists()
+    page = (tmp_path / "out/report.md").read_text()
+    assert "**Missing**" in page and "## Main comparison" not in page and "budgets 16k;" in page
+    assert all(p.stat().st_size > 0 for p in (tmp_path / "out").iterdir())
+
+
+def test_a_single_env_report_draws_one_panel(tmp_path):
+    from PIL import Image
+
+    both = rp.report(ROOT / "docs/results/raw", tmp_path / "both")
+    raw = _copy_raw(tmp_path, lambda f: "acrobot" in f.parts)
+    one = rp.report(raw, tmp_path / "one")
+    assert {r["env"] for r in one["table2"]} == {"acrobot"} and len(both["table2"]) == 2 * len(one["table2"])
+    for fig in ("budget.png", "tradeoff.png"):
+        w_one, w_both = Image.open(tmp_path / "one" / fig).size[0], Image.open(tmp_path / "both" / fig).size[0]
+        assert w_both > 1.8 * w_one, (fig, w_one, w_both)
+    assert "CartPole" not in (tmp_path / "one/budget.md").read_text()
+
+
+def _rows(values: dict) -> list[dict]:
+    """Synthetic result rows: ``{(head, budget): [[replicas of teacher 0], [of teacher 1], ...]}``."""
+    rows = []
+    for (head, budget), teachers in values.items():
+        for t, reps in enumerate(teachers):
+            for r, v in enumerate(reps):
+                rows.append({"env": "cartpole", "head": head, "budget": None if budget == "full" else budget,
+                             "teacher_seed": t, "replica": r, "selected": float(v),
+                             "dataset": {"steps": 24_000 if budget == "full" else budget}})
+    return rows
+
+
+def _grid(d8, angle, amplitude) -> list[dict]:
+    """Per head a function (budget, teacher, replica) -> return over 1k, 4k, full; 5 teachers x 3 replicas."""
+    values = {}
+    for head, f in (("d8", d8), ("angle", angle), ("amplitude", amplitude)):
+        for b in (1000, 4000, "full"):
+            values[(head, b)] = [[f(b, t, r) for r in range(3)] for t in range(5)]
+    return _rows(values)
+
+
+def _verdicts(rows) -> dict:
+    return {c["claim"].split()[0] + " " + c["claim"].split()[1]: c["verdict"] for c in rp.claims(rows, rp.budget_table(rows))}
+
+
+def steady(b, t, r):
+    return 490 + (t + r) % 3
+
+
+def test_the_budget_claims_decide_as_documented():
+    hungry = _grid(steady, steady, lambda b, t, r: {1000: 300, 4000: 470}.get(b, 488) + (t + r) % 3)
+    v = _verdicts(hungry)
+    assert v["Amplitude VQC"] == "holds" and v["Classical D8"] == "holds" and v["Angle VQC"] == "does not hold"
+    solved = rp.smallest_solved(rp.budget_table(hungry))
+    assert solved[("cartpole", "amplitude")] == "full" and solved[("cartpole", "d8")] == 1000
+    # a constant offset to D8 at every budget (above the threshold) is viable, not data-hungry
+    offset = _grid(steady, steady, lambda b, t, r: 480 + (t * r) % 4)
+    assert _verdicts(offset)["Amplitude VQC"] == "partly"
+    # angle spread wide at the low budgets only
+    wide = _grid(steady, lambda b, t, r: 490 + (0 if b == "full" else (-1) ** (t + r) * 8 * (t + 1)), steady)
+    assert _verdicts(wide)["Angle VQC"] == "holds"
+    # D8 falls at 1k: not insensitive
+    falls = _grid(lambda b, t, r: 400 + t if b == 1000 else steady(b, t, r), steady, steady)
+    assert _verdicts(falls)["Classical D8"] == "does not hold"
+
+
+def test_the_cluster_bootstrap_resamples_teachers_not_replicas():
+    tight = {t: [100.0 + t] * 3 for t in range(5)}
+    lo, hi = rp.cluster_ci(tight)
+    assert 100 < lo < 102 < hi < 104
+    # replicas of one teacher that agree do not narrow the CI: 3 copies give the teachers' CI
+    lo1, hi1 = rp.cluster_ci({t: [100.0 + t] for t in range(5)})
+    assert (lo, hi) == (lo1, hi1)
+    assert np.isnan(rp.cluster_ci({0: [1.0, 2.0, 3.0]})[0])

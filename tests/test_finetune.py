@@ -27,6 +27,7 @@ from vkd_env.errors import VkdError
 from vkd_policy import load_policy, paths
 from vkd_train.learn import finetune as ft
 
+ROOT = Path(__file__).resolve().parents[1]
 VKD = [sys.executable, "-m", "vkd_train.cli"]
 ROS2 = str(Path(sys.executable).parent / "ros2")
 SMALL = {"n_envs": 4, "n_steps": 32, "chunk": 2, "epochs": 2, "minibatch": 64, "eval_episodes": 2, "final_episodes": 2,
@@ -173,3 +174,39 @@ def test_head_node_serves_a_checkpoint_finetuned_with_its_last_encoder_layer(pro
             assert list(a.buttons) == [int(np.argmax(want))]
     finally:
         client.close()
+
+
+def test_the_warmstart_grid_runs_resumes_refuses_a_missing_student_and_reports_curves(tmp_path):
+    import yaml
+
+    cfg = {"envs": ["acrobot"], "teacher_seeds": [0], "heads": ["angle", "d8"], "starts": [1000, "random"],
+           "replicas": [0], "students": str(ROOT / "models/heads/{env}_seed{teacher_seed}_{head}.pt"),
+           "teachers": str(ROOT / "models/teachers/{env}_seed{teacher_seed}.pt"), "steps": {"acrobot": 256},
+           "finetune": SMALL, "out": str(tmp_path / "ws")}
+    conf = tmp_path / "ws.yaml"
+    conf.write_text(yaml.safe_dump(cfg))
+    vkd = [*VKD, "warmstart", str(conf), "--jobs", "2"]
+    done = subprocess.run(vkd, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stdout + done.stderr
+    results = sorted((tmp_path / "ws").rglob("result.json"))
+    assert len(results) == 4
+    rand = json.loads((tmp_path / "ws/acrobot/teacher0/angle/startrandom/rep0/result.json").read_text())
+    warm = json.loads((tmp_path / "ws/acrobot/teacher0/angle/start1000/rep0/result.json").read_text())
+    assert rand["student"]["path"] is None and warm["student"]["path"].endswith("acrobot_seed0_angle.pt")
+    assert warm["curve"][0]["mean"] > rand["curve"][0]["mean"]  # the distilled start is the better one
+    again = subprocess.run(vkd, capture_output=True, text=True, timeout=300)
+    assert again.returncode == 0 and "4 done, 0 to run" in again.stdout, again.stdout
+    rep = subprocess.run([*VKD, "report", str(tmp_path / "ws"), "--out", str(tmp_path / "rep")], capture_output=True,
+                         text=True, timeout=300)
+    assert rep.returncode == 0, rep.stderr
+    md = (tmp_path / "rep/finetune.md").read_text()
+    assert md.count("| Acrobot Pixels |") == 4 and "KD 1k student" in md and "random head" in md
+    assert (tmp_path / "rep/finetune.png").stat().st_size > 10_000
+    # a start whose student does not exist: refused before any run, nothing written
+    cfg["starts"] = [1000]
+    cfg["students"] = str(tmp_path / "nowhere/{head}_{budget}.pt")
+    cfg["out"] = str(tmp_path / "ws2")
+    conf.write_text(yaml.safe_dump(cfg))
+    bad = subprocess.run(vkd, capture_output=True, text=True, timeout=300)
+    assert bad.returncode == 2 and "does not exist" in bad.stderr and "Traceback" not in bad.stderr, bad.stderr
+    assert not (tmp_path / "ws2").exists()

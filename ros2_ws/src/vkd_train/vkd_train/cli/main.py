@@ -244,6 +244,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--teacher-seeds", nargs="+", type=int, default=None, help="only these teacher seeds of the grid")
     p.set_defaults(func=_target("vkd_train.learn.sweep:run"))
 
+    p = sub.add_parser("warmstart", help="the warm-start experiment: a grid of `vkd finetune` runs (resumable)",
+                       description="Fine-tune, for every env x teacher x head x start x replica of CONFIG, a student with PPO: "
+                       "starts are the budget study's distilled students (a KD budget) or 'random' (a fresh head). Rerun the "
+                       "same command to resume. Then `vkd report OUT --out DIR` draws the return curves.")
+    p.add_argument("config", help="grid YAML, e.g. configs/finetune_warmstart.yaml")
+    p.add_argument("--executor", choices=("local", "ray"), default="local", help="local process pool (default) or Ray tasks")
+    p.add_argument("--jobs", type=POSITIVE_INT, default=1, help="parallel runs")
+    p.add_argument("--ray-address", default=None, help="Ray cluster address (default: RAY_ADDRESS or a local Ray)")
+    p.set_defaults(func=_target("vkd_train.learn.warmstart:run"))
+
     p = sub.add_parser("report", help="tables (Markdown, CSV) and figures from a results folder")
     p.add_argument("results_dir", help="a sweep's results folder (runs/<name>), or any folder of result.json files")
     p.add_argument("--out", required=True, help="directory for report.md, tables (.md, .csv) and figures (.png)")

@@ -42,6 +42,8 @@ def collect(root: Path) -> list[dict]:
     rows = []
     for f in sorted(root.rglob("result.json")):
         r = json.loads(f.read_text())
+        if "curve" in r and "steps_to_threshold" in r:  # a `vkd finetune` result: vkd_train.learn.warmstart's report
+            continue
         budget = r["config"].get("budget")
         teacher_seed = None
         for part in f.parts:
@@ -442,6 +444,14 @@ def report(root: str | Path, out: str | Path) -> dict:
 
 
 def run(args: argparse.Namespace) -> int:
+    from vkd_train.learn import warmstart
+
+    root = Path(args.results_dir)
+    if root.is_dir() and not collect(root) and warmstart.collect(root):  # a folder of `vkd finetune` runs
+        w = warmstart.report(root, Path(args.out))
+        print(w["markdown"])
+        print(f"\nwrote {args.out}/report.md, finetune (.md, .csv) and finetune.png from {w['runs']} fine-tuning runs")
+        return 0
     r = report(args.results_dir, args.out)
     if r["table2"]:
         print(markdown_t2(r["table2"]))

@@ -137,17 +137,19 @@ def _attempt(run: Run, cfg: dict) -> dict:
                 "traceback": traceback.format_exc()}
 
 
-def execute(runs: list[Run], cfg: dict, executor: str, jobs: int, ray_address: str | None = None):
-    """Yield each run's status as it finishes (failed runs get one retry)."""
+def execute(runs: list, cfg: dict, executor: str, jobs: int, ray_address: str | None = None, worker=None):
+    """Yield each run's status as it finishes (failed runs get one retry). ``worker(run, cfg)`` does one
+    run and returns its status (default: one distillation; :mod:`vkd_train.learn.warmstart` passes its own)."""
+    worker = worker or _attempt
     if executor == "local":
         with ProcessPoolExecutor(max_workers=max(1, jobs)) as pool:
-            pending = {pool.submit(_attempt, r, cfg): (r, 0) for r in runs}
+            pending = {pool.submit(worker, r, cfg): (r, 0) for r in runs}
             while pending:
                 for fut in as_completed(list(pending)):
                     run, tries = pending.pop(fut)
                     status = fut.result()
                     if status["status"] == "failed" and tries == 0:
-                        pending[pool.submit(_attempt, run, cfg)] = (run, 1)
+                        pending[pool.submit(worker, run, cfg)] = (run, 1)
                         continue
                     yield status
                     break
@@ -163,7 +165,7 @@ def execute(runs: list[Run], cfg: dict, executor: str, jobs: int, ray_address: s
     else:  # a local Ray instance, as wide as --jobs
         ray.init(num_cpus=max(1, jobs), ignore_reinit_error=True, include_dashboard=False, log_to_driver=False)
     try:
-        task = ray.remote(num_cpus=1, max_retries=0)(_attempt)
+        task = ray.remote(num_cpus=1, max_retries=0)(worker)
         pending = {task.remote(r, cfg): (r, 0) for r in runs}
         while pending:
             done, _ = ray.wait(list(pending), num_returns=1)

@@ -119,3 +119,25 @@ def test_the_cluster_bootstrap_resamples_teachers_not_replicas():
     lo1, hi1 = rp.cluster_ci({t: [100.0 + t] for t in range(5)})
     assert (lo, hi) == (lo1, hi1)
     assert np.isnan(rp.cluster_ci({0: [1.0, 2.0, 3.0]})[0])
+
+
+def test_feature_statistics_on_known_features():
+    from vkd_train.learn.features import statistics
+
+    n = 200
+    phi = np.zeros((n, 512))
+    actions = np.arange(n) % 2
+    phi[:, 0] = 1.0 + actions  # action 1: twice the norm, same direction ...
+    phi[actions == 1, 1] = 2.0  # ... and a second component
+    phi[:, 5] = 0.5
+    s = statistics(phi, actions)
+    assert s["dead"] == pytest.approx(509 / 512) and s["zero"] == pytest.approx(1 - (3 * n / 2 + 2 * n / 2) / (512 * n))
+    assert s["top8"] == pytest.approx(1.0) and s["probe_direction"] == 1.0 and s["probe_features"] == 1.0
+    norms = np.where(actions == 1, np.sqrt(4 + 4 + 0.25), np.sqrt(1 + 0.25))
+    assert s["norm_cv"] == pytest.approx(norms.std() / norms.mean())
+    pr = np.where(actions == 1, (8.25 ** 2) / (16 + 16 + 0.0625), (1.25 ** 2) / (1 + 0.0625))
+    assert s["participation"] == pytest.approx(pr.mean())
+    # the direction alone cannot tell two actions whose features differ only in norm
+    only_norm = np.zeros((n, 512))
+    only_norm[:, 3] = 1.0 + actions
+    assert statistics(only_norm, actions)["probe_direction"] == 0.5

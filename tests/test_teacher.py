@@ -86,10 +86,16 @@ def test_the_direct_route_trains_from_pixels_on_both_envs_and_exports_loadable_t
 
     out = tmp_path / "direct.pt"
     acrobot = subprocess.run([VKD, "teacher", "--env", "acrobot", "--route", "direct", "--direct-steps", "1024",
-                              "--seed", "0", "--out", str(tmp_path / "acrobot.pt"), "--threads", "1"],
+                              "--seed", "0", "--out", str(tmp_path / "acrobot.pt"), "--threads", "1", "--preprocess", "scale"],
                              capture_output=True, text=True, timeout=600)
     assert acrobot.returncode == 0, acrobot.stdout[-2000:] + acrobot.stderr[-2000:]
-    assert load_policy(tmp_path / "acrobot.pt").logits(np.zeros((1, 4, 84, 84), np.uint8)).shape == (1, 3)
+    plain = load_policy(tmp_path / "acrobot.pt")
+    assert plain.logits(np.zeros((1, 4, 84, 84), np.uint8)).shape == (1, 3)
+    # --preprocess travels with the checkpoint (its contract's value too); a resume with another is refused
+    assert plain.metadata["preprocess"] == "scale" == plain.encoder.preprocess == plain.contract.value
+    other = subprocess.run([VKD, "teacher", "--env", "acrobot", "--route", "direct", "--direct-steps", "1024", "--seed", "0",
+                            "--out", str(tmp_path / "acrobot.pt"), "--force"], capture_output=True, text=True, timeout=120)
+    assert other.returncode == 2 and "another configuration" in other.stderr, other.stderr
     done = subprocess.run([VKD, "teacher", "--env", "cartpole", "--route", "direct", "--direct-steps", "1024",
                            "--seed", "0", "--out", str(out), "--threads", "1"], capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
@@ -98,6 +104,7 @@ def test_the_direct_route_trains_from_pixels_on_both_envs_and_exports_loadable_t
     saved = list(Path(str(out) + ".work").glob("direct_ppo_*.zip"))
     assert len(saved) == 1  # its resumable checkpoint
     policy = load_policy(out)
+    assert policy.metadata["preprocess"] == "invert_diff"  # the default
     obs = np.zeros((3, 4, 84, 84), dtype=np.uint8)
     assert policy.logits(obs).shape == (3, 2) and policy.metadata["env_id"] == "vkd/CartPolePixels-v0"
     again = subprocess.run([VKD, "teacher", "--env", "cartpole", "--route", "direct", "--out", str(out)],

@@ -92,6 +92,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--direct-steps", type=POSITIVE_INT, default=1_000_000, help="direct: pixel PPO env steps")
     p.add_argument("--eval-seed", type=COUNT, default=1_000_000, help="seed of the final 100-episode evaluation")
     p.add_argument("--threads", type=POSITIVE_INT, default=2, help="torch CPU threads")
+    p.add_argument("--preprocess", choices=("invert_diff", "invert", "scale"), default="invert_diff",
+                   help="the encoder's input preprocessing (default invert_diff: inverted newest frame + scaled differences; "
+                        "scale: SB3's plain obs / 255); it travels with the checkpoint")
     p.add_argument("--force", action="store_true", help="replace an existing --out")
     p.set_defaults(func=_target("vkd_train.learn.teacher:run"))
 
@@ -172,6 +175,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--teacher", default=None, help="teacher checkpoint for a head (default: the one the head names)")
     _json(p)
     p.set_defaults(func=_target("vkd_train.learn.agreement:run"))
+
+    p = sub.add_parser("features", help="what the Amplitude VQC sees of a teacher's frozen features (sparsity, norms, probes)",
+                       description="Statistics of the recorded frozen features of KD bags: zero share, norm spread, share "
+                       "of the norm in the top components, effective dimension, and how well the teacher's action is told "
+                       "from the direction alone (what amplitude encoding keeps).")
+    p.add_argument("--bag", nargs="+", required=True, help="KD bag directories")
+    _seed(p)
+    _json(p)
+    p.set_defaults(func=_target("vkd_train.learn.features:run"))
 
     p = sub.add_parser("distill", help="distil a head offline from KD bags and evaluate it",
                        description="Train a head on a KD dataset with L = T^2 KL(softmax(zT/T) || softmax(zS/T)), "

@@ -42,7 +42,7 @@ from vkd_policy.heads import TeacherHead
 from vkd_policy.policy import save_teacher
 from vkd_train.learn.evaluation import evaluate
 
-PREPROCESS = "invert_diff"  # see vkd_policy.encoder
+PREPROCESS = "invert_diff"  # see vkd_policy.encoder; `vkd teacher --preprocess` sets it for its run
 STATE_IDS = {"cartpole": "CartPole-v1", "acrobot": "Acrobot-v1"}
 # RL-Zoo-style PPO settings (hyperparams/ppo.yml). Acrobot as the zoo has it, with VecNormalize
 # (observations and rewards) and 1e6 steps (measured here, seed 0, greedy: -69.7 +- 10.2 after 1e6
@@ -353,6 +353,8 @@ def run(args: argparse.Namespace) -> int:
     if out.exists() and not args.force:
         raise VkdError(f"{out} already exists", "choose another --out, or pass --force to replace it")
     torch.set_num_threads(max(1, args.threads))
+    global PREPROCESS
+    PREPROCESS = getattr(args, "preprocess", "invert_diff")  # every student, extractor and the saved teacher of this run use it
     work = Path(str(out) + ".work")
     log = Log(work / "log.jsonl")
     config = {"env": args.env, "seed": args.seed, "route": args.route, "rounds": args.rounds,

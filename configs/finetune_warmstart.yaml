@@ -11,6 +11,6 @@ starts: [1000, 4000, random]
 replicas: [0]
 teachers: models/teachers/{env}_seed{teacher_seed}.pt
 students: runs/budget/{env}/teacher{teacher_seed}/{head}/budget{budget}/rep0/final.pt
-steps: {cartpole: 20480, acrobot: 40960}       # whole chunks of 5 updates x 8 envs x 128 steps
+steps: {cartpole: 15360, acrobot: 30720}       # whole chunks of 5 updates x 8 envs x 128 steps (5120 env steps)
 finetune: {eval_episodes: 10, final_episodes: 20}
 out: runs/warmstart

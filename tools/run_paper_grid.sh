@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
-# Runs the paper's grid (configs/paper_main.yaml, then configs/paper_budget.yaml) for the given
-# envs, resumable, logging to runs/paper_grid.log, and rebuilds the report in docs/results.
+# Runs the paper's main grid (configs/paper_main.yaml -> runs/paper -> docs/results) and the budget
+# study (configs/paper_budget.yaml -> runs/budget -> docs/results/budget) for the given envs, resumable,
+# and rebuilds both reports.
 #   tools/run_paper_grid.sh acrobot cartpole        # jobs: $JOBS (default 1)
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -12,4 +13,5 @@ for env in "$@"; do
   vkd sweep configs/paper_budget.yaml --envs "$env" --jobs "$jobs"
 done
 vkd report runs/paper --out docs/results
+vkd report runs/budget --out docs/results/budget
 echo "grid wall time for $*: $(( $(date +%s) - start )) s"

@@ -42,7 +42,7 @@ def collect(root: Path) -> list[dict]:
     rows = []
     for f in sorted(root.rglob("result.json")):
         r = json.loads(f.read_text())
-        if "curve" in r and "steps_to_threshold" in r:  # a `vkd finetune` result: vkd_train.learn.warmstart's report
+        if is_finetune_result(r):  # a `vkd finetune` result: finetune_report's
             continue
         budget = r["config"].get("budget")
         teacher_seed = None
@@ -443,12 +443,126 @@ def report(root: str | Path, out: str | Path) -> dict:
             "written": written, "missing": missing, "scope": _scope(rows)}
 
 
-def run(args: argparse.Namespace) -> int:
-    from vkd_train.learn import warmstart
+# ------------------------------------------------------------------------- fine-tuning runs (vkd warmstart)
+def is_finetune_result(r: dict) -> bool:
+    return "curve" in r and "steps_to_threshold" in r
 
+
+def collect_finetune(root: Path) -> list[dict]:
+    rows = []
+    for f in sorted(root.rglob("result.json")):
+        r = json.loads(f.read_text())
+        if not is_finetune_result(r):
+            continue
+        parts = {p[:5]: p for p in f.parts if p.startswith(("teach", "start"))}
+        start = parts.get("start", "start?")[5:]
+        teacher = int(parts["teach"][7:]) if parts.get("teach", "")[7:].isdigit() else None
+        rows.append({**r, "start_kind": start, "teacher_seed": teacher, "replica": r["config"]["seed"], "file": str(f)})
+    return rows
+
+
+def _start_label(s: str) -> str:
+    return "random head" if s == "random" else f"KD {int(s) // 1000}k student" if s.isdigit() else s
+
+
+def _order(s: str) -> float:
+    return float("inf") if not s.isdigit() else int(s)
+
+
+def finetune_report(root: Path, out: Path) -> dict:
+    """``finetune.md`` / ``finetune.csv`` (return at the start and the end, env steps to the threshold)
+    and ``finetune.png`` (curves with 95 % CI bands over teachers x replicas)."""
+    rows = collect_finetune(root)
+    if not rows:
+        raise VkdError(f"no fine-tuning result.json under {root}", "run `vkd warmstart CONFIG` first")
+    out.mkdir(parents=True, exist_ok=True)
+    table = []
+    groups = defaultdict(list)
+    for r in rows:
+        groups[(r["env"], r["head"], r["start_kind"])].append(r)
+    for (env, head, start), rs in sorted(groups.items(), key=lambda kv: (_envs(rows).index(kv[0][0]),
+                                                                         list(LABELS).index(kv[0][1]), _order(kv[0][2]))):
+        def ci(key):
+            by = defaultdict(list)
+            for r in rs:
+                by[r["teacher_seed"]].append(key(r))
+            vals = [v for vs in by.values() for v in vs]
+            return float(np.mean(vals)), *cluster_ci(by)
+
+        s_mean, s_lo, s_hi = ci(lambda r: r["curve"][0]["mean"])
+        f_mean, f_lo, f_hi = ci(lambda r: r["final"])
+        reached = [r["steps_to_threshold"] for r in rs]
+        hit = [x for x in reached if x is not None]
+        table.append({"env": env, "head": head, "start": start, "n": len(rs), "start_mean": s_mean, "start_ci_low": s_lo,
+                      "start_ci_high": s_hi, "final_mean": f_mean, "final_ci_low": f_lo, "final_ci_high": f_hi,
+                      "reached": len(hit), "steps_to_threshold_median": float(np.median(hit)) if hit else None,
+                      "steps_to_threshold_max": max(hit) if hit else None, "env_steps": rs[0]["env_steps"],
+                      "env_steps_per_s_median": float(np.median([r["env_steps_per_s"] for r in rs]))})
+    _write_csv(out / "finetune.csv", table)
+    lines = ["| Environment | Variant | Start | n | Return at start (95% CI) | After RL (95% CI) | Reached threshold | "
+             "Env steps to threshold (median, max) | Env steps/s (median) |", "|---|---|---|---|---|---|---|---|---|"]
+    for t in table:
+        steps = "—" if t["steps_to_threshold_median"] is None else \
+            f"{t['steps_to_threshold_median']:.0f}, {t['steps_to_threshold_max']:.0f}"
+        lines.append(f"| {ENV_LABELS.get(t['env'], t['env'])} | {LABELS[t['head']]} | {_start_label(t['start'])} | {t['n']} | "
+                     f"{t['start_mean']:.1f} [{t['start_ci_low']:.1f}, {t['start_ci_high']:.1f}] | "
+                     f"{t['final_mean']:.1f} [{t['final_ci_low']:.1f}, {t['final_ci_high']:.1f}] | {t['reached']}/{t['n']} | "
+                     f"{steps} | {t['env_steps_per_s_median']:.0f} |")
+    md = "\n".join(lines)
+    (out / "finetune.md").write_text(md + "\n")
+    finetune_figure(rows, out / "finetune.png")
+    page = ["# Warm start: PPO from distilled students", "", f"From {len(rows)} `vkd finetune` runs under `{root}`.", "",
+            md, "", "Return at start: the curve's first point (greedy, before any update); after RL: the final evaluation. "
+            "Env steps to threshold: the first curve point whose greedy return reaches the solved threshold "
+            "(runs that never did are left out of the median and counted in 'Reached'). 95 % CI: cluster bootstrap "
+            "over teachers.", "", "![finetune.png](finetune.png)"]
+    (out / "report.md").write_text("\n".join(page) + "\n")
+    return {"runs": len(rows), "table": table, "markdown": md}
+
+
+def finetune_figure(rows: list[dict], path: Path) -> None:
+    env_labels, labels, thresholds, envs = ENV_LABELS, LABELS, THRESHOLDS, _envs(rows)
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    heads = [h for h in labels if any(r["head"] == h for r in rows)]
+    fig, axes = plt.subplots(len(heads), len(envs), figsize=(5.5 * len(envs), 3.6 * len(heads)), squeeze=False)
+    for i, head in enumerate(heads):
+        for j, env in enumerate(envs):
+            ax = axes[i][j]
+            for start in sorted({r["start_kind"] for r in rows}, key=_order):
+                rs = [r for r in rows if r["env"] == env and r["head"] == head and r["start_kind"] == start]
+                if not rs:
+                    continue
+                xs = [e["env_steps"] for e in rs[0]["curve"]]
+                means, lows, highs = [], [], []
+                for k in range(len(xs)):
+                    by = defaultdict(list)
+                    for r in rs:
+                        if k < len(r["curve"]):
+                            by[r["teacher_seed"]].append(r["curve"][k]["mean"])
+                    vals = [v for vs in by.values() for v in vs]
+                    lo, hi = cluster_ci(by)
+                    means.append(np.mean(vals)), lows.append(lo), highs.append(hi)
+                line = ax.plot(xs, means, marker=".", label=_start_label(start))[0]
+                if not any(np.isnan(lows)):
+                    ax.fill_between(xs, lows, highs, alpha=0.2, color=line.get_color(), lw=0)
+            ax.axhline(thresholds[env], ls="--", color="grey", lw=1, label=f"solved ({thresholds[env]:g})")
+            ax.set_title(f"{env_labels.get(env, env)}: {labels[head]}")
+            ax.set_xlabel("PPO env steps")
+            ax.set_ylabel("greedy return (mean, 95 % CI)")
+            ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def run(args: argparse.Namespace) -> int:
     root = Path(args.results_dir)
-    if root.is_dir() and not collect(root) and warmstart.collect(root):  # a folder of `vkd finetune` runs
-        w = warmstart.report(root, Path(args.out))
+    if root.is_dir() and not collect(root) and collect_finetune(root):  # a folder of `vkd finetune` runs
+        w = finetune_report(root, Path(args.out))
         print(w["markdown"])
         print(f"\nwrote {args.out}/report.md, finetune (.md, .csv) and finetune.png from {w['runs']} fine-tuning runs")
         return 0

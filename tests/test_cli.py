@@ -30,6 +30,11 @@ def test_the_committed_sample_bag_reads_and_names_its_teacher():
 
 def test_user_mistakes_give_usage_errors_not_tracebacks():
     done = subprocess.run([VKD, "evaluate", "--env", "pong"], capture_output=True, text=True)
+    assert done.returncode == 2 and "required: --policy" in done.stderr and "Traceback" not in done.stderr
+    teacher = str(Path(__file__).parents[1] / "models/teachers/cartpole_seed0.pt")
+    done = subprocess.run([VKD, "evaluate", "--policy", teacher, "--env", "pong"], capture_output=True, text=True)
+    assert done.returncode == 2 and "unknown env 'pong'" in done.stderr and "Traceback" not in done.stderr
+    done = subprocess.run([VKD, "video", "--policy", teacher, "--env", "pong", "--out", "x.mp4"], capture_output=True, text=True)
     assert done.returncode == 2 and "invalid choice" in done.stderr and "Traceback" not in done.stderr
 
 

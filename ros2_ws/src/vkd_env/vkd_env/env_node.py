@@ -68,7 +68,7 @@ from rclpy.event_handler import SubscriptionEventCallbacks
 from sensor_msgs.msg import CompressedImage, Image, JointState, Joy
 from std_srvs.srv import Trigger
 
-from vkd_env.envs import ENV_IDS, MAX_STEPS, PixelEnv
+from vkd_env.envs import MAX_STEPS, GymPixelEnv, PixelEnv, _builtin, frame_tag, spec
 from vkd_env.errors import VkdError
 from vkd_env.images import COMPRESSIONS, frame_to_compressed, frame_to_image
 from vkd_env.spin import ManagedNode, check_parameter_names, declare_checked, linger, publish_status, run_node, serve_until_done
@@ -79,12 +79,13 @@ from vkd_env.topics import (ACTION_QOS, ACTION_TOPIC, COMPRESSED_SUFFIX, EPISODE
 # after a new action publisher matched: how long an answer already on its way gets before the pending
 # observation goes out again (long enough that a head that heard it answers first, so no duplicate)
 REMATCH_GRACE_S = 0.5
-CHOICES = {"env": tuple(ENV_IDS), "mode": ("lockstep", "realtime"), "renderer": ("fast", "gymnasium"),
+CHOICES = {"mode": ("lockstep", "realtime"), "renderer": ("fast", "gymnasium"),
            "publish": ("stacked", "frames", "both"), "frame_format": ("mono8", "rgb8"),
            "compression": COMPRESSIONS}
 # (name, default, description, limits): every parameter typed and bounded; read-only (fixed at start)
 PARAMETERS = (
-    ("env", "cartpole", "environment", dict(choices=CHOICES["env"])),
+    ("env", "cartpole", "environment: cartpole, acrobot, or a gymnasium id with rgb_array rendering and discrete "
+                        "actions (e.g. LunarLander-v3; its frames are its own renders)", {}),
     ("seed", 0, "seed of episode 0; episode k resets with seed + k", dict(low=0, high=2**31 - 1)),
     ("episodes", 0, "episodes to run, then exit (0 = forever)", dict(low=0, high=10**9)),
     ("mode", "lockstep", "lockstep: step on each answering action; realtime: step at rate_hz", dict(choices=CHOICES["mode"])),
@@ -160,11 +161,17 @@ class EnvNode(ManagedNode):
         _check_frame_options(p)
         check_parameter_names(self)
         self.env_name, self.seed, self.episodes, self.mode = p["env"], int(p["seed"]), int(p["episodes"]), p["mode"]
+        try:  # a builtin name, or a gymnasium id env_node can serve (unknown, no rgb_array, continuous: refused)
+            self.task = spec(self.env_name)
+        except VkdError as error:
+            raise VkdError(f"parameter env={self.env_name!r}: {error.problem}", error.fix) from None
+        self.builtin = _builtin(self.env_name)
+        self.env_tag = frame_tag(self.env_name)  # the frame id's env part: vkd/<tag>/<episode>/<t>
         self.publish_mode, self.compressed, self.compression = p["publish"], bool(p["compressed"]), p["compression"]
         self.frame_format = None if self.publish_mode == "stacked" else p["frame_format"]
         self.rgb = self.frame_format == "rgb8"  # full-size frames exist only from gymnasium's renderer
         self.renderer = "gymnasium" if self.rgb else p["renderer"]
-        self.env: PixelEnv | None = None  # made by configure, freed by cleanup
+        self.env: PixelEnv | GymPixelEnv | None = None  # made by configure, freed by cleanup
         self.active = False
         self.n_actions = 0
 
@@ -205,15 +212,18 @@ class EnvNode(ManagedNode):
     # --------------------------------------------------------------------- lifecycle
     def on_configure(self, state):
         def configure():
-            self.env = PixelEnv(self.env_name, renderer=self.renderer, render_mode="rgb_array" if self.rgb else None)
-            # full-size frames alone: the stacked observation (grey + resize, ~1 ms a step) is never sent
-            self.env.observe = not (self.rgb and self.publish_mode == "frames")
+            if self.builtin is not None:
+                self.env = PixelEnv(self.builtin, renderer=self.renderer, render_mode="rgb_array" if self.rgb else None)
+                # full-size frames alone: the stacked observation (grey + resize, ~1 ms a step) is never sent
+                self.env.observe = not (self.rgb and self.publish_mode == "frames")
+            else:  # any gymnasium id: its own renders through the contract
+                self.env = GymPixelEnv(self.env_name, render_mode="rgb_array" if self.rgb else None)
             self.n_actions = int(self.env.action_space.n)
             if self.episodes and self.episode >= self.episodes:
                 self.done = True
             else:
                 self._start_episode()  # published once active
-            self.get_logger().info(f"configured {ENV_IDS[self.env_name]}: episode {self.episode} (seed "
+            self.get_logger().info(f"configured {self.task.id}: episode {self.episode} (seed "
                                    f"{self.seed + self.episode}) waits for activate")
         return self.guarded("configure", state, configure)
 
@@ -229,7 +239,7 @@ class EnvNode(ManagedNode):
             what = {"stacked": "stacked observations", "frames": f"{self.frame_format} frames",
                     "both": f"stacked observations and {self.frame_format} frames"}[self.publish_mode]
             what += f" (and their {self.compression.upper()})" if self.compressed else ""
-            self.get_logger().info(f"serving {ENV_IDS[self.env_name]} in {self.mode} mode, seed {self.seed}, "
+            self.get_logger().info(f"serving {self.task.id} in {self.mode} mode, seed {self.seed}, "
                                    f"episodes {self.episodes or 'forever'}; publishing {what}")
             if self.rgb:
                 self.get_logger().info("frame_format rgb8: rendering with gymnasium's renderer (the renderer parameter "
@@ -282,7 +292,7 @@ class EnvNode(ManagedNode):
         self.pending = self._new_stamp()
         self.published_at = self.sent_at = time.monotonic()
         rgb = self.env.render() if self.frame_format == "rgb8" else None  # the render behind obs[-1], kept by the env
-        self.pending_msgs = frame_messages(obs, rgb, self.pending, f"vkd/{self.env_name}/{self.episode}/{self.t}",
+        self.pending_msgs = frame_messages(obs, rgb, self.pending, f"vkd/{self.env_tag}/{self.episode}/{self.t}",
                                            stacked=self.publish_mode != "frames", frame_format=self.frame_format,
                                            compressed=self.compressed, compression=self.compression)
         if self.active:
@@ -328,7 +338,7 @@ class EnvNode(ManagedNode):
         step_stamp = self.pending
         self._applied = step_stamp
         obs, reward, terminated, truncated, _ = self.env.step(action)
-        truncated = truncated or self.t + 1 >= MAX_STEPS
+        truncated = truncated or (self.builtin is not None and self.t + 1 >= MAX_STEPS)  # a gymnasium id: its own limit
         tr = JointState(name=TRANSITION_FIELDS,
                         position=[float(reward), float(terminated), float(truncated), float(self.episode), float(self.t)],
                         velocity=[float(action)])  # the action applied: a monitor needs no second topic
@@ -347,7 +357,7 @@ class EnvNode(ManagedNode):
         values = {"return": self.ep_return, "length": self.t, "terminated": terminated, "truncated": truncated,
                   "seed": self.ep_seed, "episode": self.episode, "aborted": aborted}
         status = DiagnosticStatus(level=DiagnosticStatus.OK, name=f"vkd/episode/{self.episode}",
-                                  message=f"return {self.ep_return:g} in {self.t} steps", hardware_id=ENV_IDS[self.env_name],
+                                  message=f"return {self.ep_return:g} in {self.t} steps", hardware_id=self.task.id,
                                   values=[KeyValue(key=k, value=str(v).lower() if isinstance(v, bool) else str(v)) for k, v in values.items()])
         msg = DiagnosticArray(status=[status])
         msg.header.stamp = ns_to_stamp(stamp)
@@ -435,7 +445,7 @@ class EnvNode(ManagedNode):
                   "wait_p50_ms": f"{np.percentile(waits, 50):.3f}", "wait_p99_ms": f"{np.percentile(waits, 99):.3f}",
                   "longest_pause_s": f"{self.longest_pause_s:.2f}",
                   **{k: str(v) for k, v in self.counts.items()}, "state": self.state, "mode": self.mode,
-                  "env": ENV_IDS[self.env_name],
+                  "env": self.task.id,
                   "publish": self.publish_mode, "frame_format": self.frame_format or "none", "renderer": self.renderer}
         rejected = self.counts["stale"] + self.counts["out_of_range"] + self.counts["malformed"]
         message = f"{rejected} rejected actions" if rejected else "ok"

@@ -328,6 +328,13 @@ def spec(env, **env_kwargs) -> TaskSpec:
         base.close()
 
 
+def frame_tag(env: str) -> str:
+    """The env part of env_node's frame ids ``vkd/<tag>/<episode>/<t>``: a builtin's short name (cartpole),
+    else the gymnasium id with ``/`` made ``_`` (so a namespaced id such as ``ALE/Pong-v5`` stays one part)."""
+    name = _builtin(env)
+    return name if name is not None else env.replace("/", "_")
+
+
 def n_actions(env, **env_kwargs) -> int:
     """The number of actions of a task (see :func:`spec`)."""
     return spec(env, **env_kwargs).n_actions

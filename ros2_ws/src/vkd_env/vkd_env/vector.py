@@ -50,3 +50,59 @@ class PixelBatch:
         term = np.array([o[2] for o in out], dtype=bool)
         trunc = np.array([o[3] for o in out], dtype=bool) | (self.t[slots] >= MAX_STEPS)
         return state, reward, term, trunc
+
+
+class GymBatch:
+    """K copies of a generic pixel env (:class:`vkd_env.envs.GymPixelEnv` over any gymnasium id) with
+    :class:`PixelBatch`'s interface: explicit seeded resets, ``obs`` [K, 4, 84, 84], ``states``. Each slot
+    renders through the wrapped env's own ``render()`` (the contract's frame), one after another; the
+    time limit is the wrapped env's (``truncated``)."""
+
+    def __init__(self, env: str, n: int, **env_kwargs):
+        from vkd_env.envs import GymPixelEnv
+
+        self.env = env
+        self.n = n
+        self.envs = [GymPixelEnv(env, env_kwargs=env_kwargs or None) for _ in range(n)]
+        self.obs = np.zeros((n, STACK, FRAME, FRAME), dtype=np.uint8)
+        self.t = np.zeros(n, dtype=np.int64)
+        self.n_actions = self.envs[0].n_actions
+        self._state: list = [None] * n
+
+    def states(self, idx) -> np.ndarray:
+        """The wrapped envs' last observations (a flat Box state), as float64 rows."""
+        if self.envs[0].state_space is None:
+            raise ValueError(f"{self.env} has no flat vector state")
+        return np.array([np.asarray(self._state[i], dtype=np.float64) for i in idx])
+
+    def reset(self, slots, seeds) -> np.ndarray | None:
+        slots = list(slots)
+        for i, s in zip(slots, seeds):
+            self.obs[i], info = self.envs[i].reset(seed=int(s))
+            self._state[i] = info.get("state")
+            self.t[i] = 0
+        return None if self._state[slots[0]] is None else np.array([self._state[i] for i in slots], np.float32)
+
+    def step(self, slots, actions):
+        slots = list(slots)
+        reward = np.zeros(len(slots))
+        term = np.zeros(len(slots), dtype=bool)
+        trunc = np.zeros(len(slots), dtype=bool)
+        for k, (i, a) in enumerate(zip(slots, actions)):
+            self.obs[i], reward[k], term[k], trunc[k], info = self.envs[i].step(int(a))
+            self._state[i] = info.get("state")
+            self.t[i] += 1
+        state = None if self._state[slots[0]] is None else np.array([self._state[i] for i in slots], np.float32)
+        return state, reward, term, trunc
+
+    def close(self) -> None:
+        for e in self.envs:
+            e.close()
+
+
+def make_batch(env: str, n: int):
+    """A :class:`PixelBatch` of a builtin env (its fast renderer, batched), else a :class:`GymBatch`."""
+    from vkd_env.envs import _builtin
+
+    name = _builtin(env)
+    return PixelBatch(name, n) if name is not None else GymBatch(env, n)

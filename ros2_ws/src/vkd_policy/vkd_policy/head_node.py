@@ -87,14 +87,15 @@ BACKENDS = ("fused", "default.qubit", "lightning.qubit")
 DEVICES = ("cpu", "cuda")
 INPUTS = ("stacked", "frames")
 TRANSPORTS = ("any", "raw", "compressed")
-CHOICES = {"head": HEADS, "backend": BACKENDS, "device": DEVICES, "env": paths.ENV_NAMES, "input": INPUTS,
+CHOICES = {"head": HEADS, "backend": BACKENDS, "device": DEVICES, "input": INPUTS,
            "image_transport": TRANSPORTS}
 RELOAD = ("head", "env", "teacher_checkpoint", "head_checkpoint", "heads_dir", "backend", "device", "shots", "noise",
           "device_model", "readout_seed")
 # (name, default, description, limits, read_only)
 PARAMETERS = (
     ("head", "angle", "which head serves actions", dict(choices=HEADS), False),
-    ("env", "cartpole", "environment the checkpoints belong to", dict(choices=paths.ENV_NAMES), False),
+    ("env", "cartpole", "environment the checkpoints belong to: cartpole, acrobot, or a gymnasium id "
+     "(e.g. LunarLander-v3)", {}, False),
     ("teacher_checkpoint", "", "teacher checkpoint (frozen encoder); empty: the shipped one", {}, False),
     ("head_checkpoint", "", "distilled head checkpoint, used whatever `head` is; empty: the one for `head` in "
      "heads_dir", {}, False),
@@ -290,6 +291,11 @@ class HeadNode(ManagedNode):
             declare_checked(self, name, default, description, read_only=read_only, **limits)
         check_parameter_names(self)
         check_readout(*(self.get_parameter(k).value for k in ("shots", "noise", "device_model")))  # refused at start
+        env = self.get_parameter("env").value
+        try:  # a builtin name or a gymnasium id with rgb_array rendering and discrete actions
+            spec(env)
+        except VkdError as error:
+            raise VkdError(f"parameter env={env!r}: {error.problem}", error.fix) from None
         self.input = str(self.get_parameter("input").value)
         self.stack_timeout_s = float(self.get_parameter("stack_timeout_s").value)
         self.policy = None

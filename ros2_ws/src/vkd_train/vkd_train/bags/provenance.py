@@ -11,7 +11,7 @@ from importlib import metadata as importlib_metadata
 from pathlib import Path
 
 
-from vkd_env.envs import ENV_IDS
+from vkd_env.envs import spec
 
 PACKAGES = ("torch", "gymnasium", "pennylane", "pennylane_lightning", "rosbags", "mcap", "numpy", "opencv-python-headless",
             "stable_baselines3", "ros-jazzy-rclpy")
@@ -51,7 +51,7 @@ def package_versions() -> dict[str, str]:
 def build(teacher: Path, env: str, seed: int, episodes: int, renderer: str = "fast") -> dict:
     from vkd_policy.checkpoint import VERSION
 
-    return {"teacher": str(teacher), "teacher_sha256": file_sha256(teacher), "env_id": ENV_IDS[env],
+    return {"teacher": str(teacher), "teacher_sha256": file_sha256(teacher), "env_id": spec(env).id,
             "renderer": renderer, "seed": seed, "episode_seeds": f"{seed}..{seed + episodes - 1}" if episodes > 0 else f"{seed} + k for episode k",
             "episodes": episodes, "vkd_version": VERSION, "git_commit": git_commit(),
             "packages": package_versions(), "command": " ".join(sys.argv), "python": sys.version.split()[0],

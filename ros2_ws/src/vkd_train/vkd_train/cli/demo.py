@@ -14,7 +14,7 @@ import json
 import time
 from pathlib import Path
 
-from vkd_env.envs import n_actions as actions_of
+from vkd_env.envs import n_actions as actions_of, spec
 from vkd_env.errors import VkdError
 
 
@@ -34,8 +34,9 @@ def plot(rows: list[dict], path: Path, env: str) -> None:
     ax.bar(names, means, color=["#777777", "#3b7dd8", "#d8743b"][: len(rows)])
     for i, r in enumerate(rows):
         ax.scatter([i] * len(r["returns"]), r["returns"], color="black", s=12, zorder=3)
-    threshold = {"cartpole": 475, "acrobot": -100}[env]
-    ax.axhline(threshold, ls="--", color="grey", lw=1, label=f"solved ({threshold})")
+    threshold = spec(env).reward_threshold
+    if threshold is not None:
+        ax.axhline(threshold, ls="--", color="grey", lw=1, label=f"solved ({threshold:g})")
     ax.set_ylabel("episode return over ROS 2")
     ax.set_title(f"vkd demo: teacher vs distilled students ({env})")
     ax.legend()

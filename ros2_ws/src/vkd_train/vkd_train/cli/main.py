@@ -13,7 +13,15 @@ from typing import Callable
 
 from vkd_env.errors import VkdError
 
-ENVS = ("cartpole", "acrobot")
+ENVS = ("cartpole", "acrobot")  # the builtin envs (fast renderers); commands that say so take any gymnasium id
+ANY_ENV = "cartpole, acrobot, or any gymnasium id with rgb_array rendering and discrete actions (e.g. LunarLander-v3)"
+
+
+def _env(text: str) -> str:
+    """An argparse type for ``--env``: a builtin name or a gymnasium id, checked by the command (vkd_env.envs.spec)."""
+    if not text or text != text.strip() or any(c.isspace() for c in text):
+        raise argparse.ArgumentTypeError(f"{text!r} is not an env name or gymnasium id")
+    return text
 HEADS = ("d512", "d16", "d8", "angle", "amplitude")
 EXIT_USER_ERROR = 2
 
@@ -80,11 +88,14 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("teacher", help="train a visual teacher (direct pixel RL, or the staged route)",
                        description="Train a pixel teacher and save it as a vkd_policy checkpoint (frozen encoder + "
                        "policy layer). Resumable: rerun the same command after an interruption.")
-    p.add_argument("--env", choices=ENVS, required=True, help="pixel environment")
+    p.add_argument("--env", type=_env, required=True, metavar="ENV", help=f"pixel environment: {ANY_ENV}")
     p.add_argument("--route", choices=("direct", "staged"), default="staged",
                    help="staged (default): state PPO -> DAgger bootstrap -> pixel PPO finetune; direct: pixel PPO only (hours)")
     p.add_argument("--out", required=True, help="checkpoint path to write (.pt); work files go to OUT.work/")
     _seed(p)
+    p.add_argument("--state-steps", type=POSITIVE_INT, default=None,
+                   help="staged: env steps of the state PPO teacher (default: the env's RL Zoo budget, e.g. 1e6 for "
+                        "LunarLander-v3; 2e5 for an env the zoo lacks)")
     p.add_argument("--rounds", type=POSITIVE_INT, default=6, help="staged: at most this many DAgger rounds (default 6)")
     p.add_argument("--updates", type=POSITIVE_INT, default=1000, help="staged: Adam updates (batch 128) per DAgger round")
     p.add_argument("--finetune-steps", type=COUNT, default=20_000,
@@ -100,7 +111,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("evaluate", help="evaluate a policy checkpoint in the pixel env (vectorised, greedy)")
     p.add_argument("--policy", required=True, help="a teacher or head checkpoint (a head is composed with its teacher)")
-    p.add_argument("--env", choices=ENVS, required=True, help="pixel environment")
+    p.add_argument("--env", type=_env, required=True, metavar="ENV", help=f"pixel environment: {ANY_ENV}")
     p.add_argument("--episodes", type=POSITIVE_INT, default=100, help="episodes; episode k is seeded SEED + k (default 100)")
     _seed(p)
     _json(p)
@@ -122,7 +133,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("record", help="record teacher rollouts over ROS 2 into an MCAP bag")
     p.add_argument("--teacher", required=True, help="teacher checkpoint that acts and labels every step")
-    p.add_argument("--env", choices=ENVS, required=True, help="pixel environment")
+    p.add_argument("--env", type=_env, required=True, metavar="ENV", help=f"pixel environment: {ANY_ENV}")
     p.add_argument("--episodes", type=POSITIVE_INT, default=10, help="episodes to record (ignored with --steps)")
     p.add_argument("--steps", type=POSITIVE_INT, default=None,
                    help="record whole episodes until at least this many steps (instead of --episodes)")
@@ -137,7 +148,7 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Start env_node and head_node in --namespace on this shell's ROS_DOMAIN_ID, print "
                                    "each finished episode, stop both cleanly on Ctrl-C. Inspect it from another "
                                    "shell: `ros2 topic hz /robot1/vkd/action`, `ros2 lifecycle get /robot1/head_node`.")
-    p.add_argument("--env", choices=ENVS, default="cartpole", help="pixel environment (default cartpole)")
+    p.add_argument("--env", type=_env, default="cartpole", metavar="ENV", help=f"pixel environment (default cartpole): {ANY_ENV}")
     p.add_argument("--head", choices=["teacher", *HEADS], default="angle", help="policy to serve (default angle)")
     p.add_argument("--head-checkpoint", default=None, help="head checkpoint (default: the shipped one, models/heads/)")
     p.add_argument("--teacher", default=None, help="teacher checkpoint (default: the shipped one, models/teachers/)")
@@ -219,7 +230,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--student", default=None, help="the warm start: a head checkpoint written by `vkd distill`")
     p.add_argument("--random-head", choices=HEADS, default=None, help="instead: a freshly initialised head of this kind (needs --teacher)")
     p.add_argument("--teacher", default=None, help="teacher checkpoint (default: the one the student names)")
-    p.add_argument("--env", choices=ENVS, required=True, help="pixel environment (must be the checkpoint's)")
+    p.add_argument("--env", type=_env, required=True, metavar="ENV", help=f"pixel environment (the checkpoint's): {ANY_ENV}")
     p.add_argument("--steps", type=POSITIVE_INT, default=50_000,
                    help="env steps of PPO, rounded up to whole chunks (default 50000)")
     p.add_argument("--out", required=True, help="output directory (work files in OUT/work/, for resuming)")
@@ -252,7 +263,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="local: a process pool on this machine (default); ray: Ray tasks (pip install ray)")
     p.add_argument("--jobs", type=POSITIVE_INT, default=1, help="parallel runs (local: processes)")
     p.add_argument("--ray-address", default=None, help="Ray cluster address (default: RAY_ADDRESS or a local Ray)")
-    p.add_argument("--envs", nargs="+", choices=ENVS, default=None, help="only these envs of the grid")
+    p.add_argument("--envs", nargs="+", type=_env, default=None, metavar="ENV", help="only these envs of the grid")
     p.add_argument("--teacher-seeds", nargs="+", type=int, default=None, help="only these teacher seeds of the grid")
     p.set_defaults(func=_target("vkd_train.learn.sweep:run"))
 

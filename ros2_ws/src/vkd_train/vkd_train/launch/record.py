@@ -18,7 +18,7 @@ import tempfile
 import threading
 from pathlib import Path
 
-from vkd_env.envs import ENV_IDS
+from vkd_env.envs import spec
 from vkd_env.errors import VkdError
 from vkd_train.bags.provenance import build as provenance
 from vkd_train.launch.processes import check_namespace, namespace_args, private_domain, ros2_command
@@ -35,8 +35,9 @@ def run(args: argparse.Namespace) -> int:
     if out.exists():
         raise VkdError(f"{out} already exists; a bag is never overwritten", "choose a new --out")
     policy = load_policy(teacher, expect_head="teacher")  # refuse a bad teacher before starting anything
-    if policy.metadata["env_id"] != ENV_IDS[args.env]:
-        raise VkdError(f"{teacher} is a teacher for {policy.metadata['env_id']}, not {ENV_IDS[args.env]}",
+    task = spec(args.env)  # unknown ids, no rgb_array render, continuous actions: refused before any node starts
+    if policy.metadata["env_id"] != task.id:
+        raise VkdError(f"{teacher} is a teacher for {policy.metadata['env_id']}, not {task.id}",
                        "pass --env matching the teacher")
     steps = getattr(args, "steps", None)
     if steps is not None:

@@ -143,7 +143,8 @@ def distill(cfg: dict, progress: bool = True) -> dict:
     data = ds.load(cfg["bag"], budget=cfg["budget"], seed=cfg["seed"])
     teacher_path = resolve_teacher(data, cfg["bag"], cfg.get("teacher"))
     teacher = load_policy(teacher_path, expect_head="teacher")
-    env_name = next(k for k, v in ENV_IDS.items() if v == teacher.metadata["env_id"])
+    # a builtin's short name (cartpole|acrobot), else the task's gymnasium id (LunarLander-v3)
+    env_name = next((k for k, v in ENV_IDS.items() if v == teacher.metadata["env_id"]), teacher.metadata["env_id"])
     n_actions = data.n_actions
     head = make_head(cfg["head"], n_actions, backend=cfg["backend"])
     quantum = cfg["head"] in QUANTUM

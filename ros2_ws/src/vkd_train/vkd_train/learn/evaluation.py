@@ -1,6 +1,7 @@
 """Evaluation protocol: greedy episodes in the pixel env, episode i seeded with ``seed + i``.
 
-Episodes run in parallel slots of a :class:`vkd_env.vector.PixelBatch` with batched inference;
+Episodes run in parallel slots of a :class:`vkd_env.vector.PixelBatch` (a builtin env) or
+:class:`vkd_env.vector.GymBatch` (any other gymnasium id) with batched inference;
 each episode's dynamics depend only on its seed and the policy, so the numbers are the same for a
 seed whatever the slot count, and equal to stepping :class:`vkd_env.PixelEnv` one by one.
 """
@@ -13,7 +14,7 @@ from typing import Callable
 
 import numpy as np
 
-from vkd_env.vector import PixelBatch
+from vkd_env.vector import make_batch
 
 ActFn = Callable[[np.ndarray], np.ndarray]
 
@@ -23,7 +24,7 @@ def evaluate(act: ActFn, env: str, episodes: int = 100, seed: int = 0, n_envs: i
     """Run ``episodes`` greedy episodes; returns mean, std and every episode's return and length."""
     if episodes < 1:
         raise ValueError("episodes must be >= 1")
-    batch = PixelBatch(env, min(n_envs, episodes))
+    batch = make_batch(env, min(n_envs, episodes))
     returns = np.zeros(episodes)
     lengths = np.zeros(episodes, dtype=np.int64)
     slot_episode = list(range(batch.n))
@@ -80,9 +81,11 @@ def trace(policy, env: str, episodes: int, seed: int = 0, first: int = 0, render
 
     The per-step reference that every other route (ROS, a bag replay) is compared with.
     """
-    from vkd_env.envs import MAX_STEPS, PixelEnv
+    from vkd_env.envs import MAX_STEPS, GymPixelEnv, PixelEnv, _builtin
 
-    pixel_env = PixelEnv(env, renderer=renderer)
+    name = _builtin(env)
+    pixel_env = PixelEnv(name, renderer=renderer) if name is not None else GymPixelEnv(env)
+    limit = MAX_STEPS if name is not None else float("inf")  # a gymnasium id truncates by its own time limit
     steps = []
     for episode in range(first, first + episodes):
         obs, _ = pixel_env.reset(seed=seed + episode)
@@ -94,9 +97,18 @@ def trace(policy, env: str, episodes: int, seed: int = 0, first: int = 0, render
                           "logits": [float(x) for x in logits], "action": action})
             obs, reward, terminated, truncated, _ = pixel_env.step(action)
             steps[-1]["reward"] = float(reward)
-            done, t = terminated or truncated or t + 1 >= MAX_STEPS, t + 1
+            done, t = terminated or truncated or t + 1 >= limit, t + 1
     pixel_env.close()
     return steps
+
+
+def check_env_id(policy, env_id: str, path, env: str) -> None:
+    """Refuse a checkpoint trained for another task than ``--env``, naming both."""
+    from vkd_env.errors import VkdError
+
+    if policy.metadata["env_id"] != env_id:
+        raise VkdError(f"{path} was trained on {policy.metadata['env_id']}, not {env_id} (--env {env})",
+                       f"pass --env {policy.metadata['env_id']}, or a checkpoint for {env}")
 
 
 def policy_act(policy) -> ActFn:
@@ -105,20 +117,18 @@ def policy_act(policy) -> ActFn:
 
 def run(args: argparse.Namespace) -> int:
     """``vkd evaluate``."""
-    from vkd_env.envs import ENV_IDS
-    from vkd_env.errors import VkdError
+    from vkd_env.envs import spec
     from vkd_policy import load_policy
 
-    policy = load_policy(args.policy, expect_actions={"cartpole": 2, "acrobot": 3}[args.env])
-    if policy.metadata["env_id"] != ENV_IDS[args.env]:
-        raise VkdError(f"{args.policy} was trained on {policy.metadata['env_id']}, not {ENV_IDS[args.env]}",
-                       f"pass --env matching the checkpoint, or a checkpoint for {args.env}")
+    task = spec(args.env)  # an unknown id, no rgb_array render, continuous actions: refused here
+    policy = load_policy(args.policy, expect_actions=task.n_actions)
+    check_env_id(policy, task.id, args.policy, args.env)
     result = evaluate(policy_act(policy), args.env, args.episodes, args.seed, progress=not args.json)
     result["policy"] = str(args.policy)
     if args.json:
         print(json.dumps(result, indent=2))
     else:
-        print(f"{args.policy} on {ENV_IDS[args.env]}: {result['mean']:.1f} ± {result['std']:.1f} over "
+        print(f"{args.policy} on {task.id}: {result['mean']:.1f} ± {result['std']:.1f} over "
               f"{args.episodes} episodes (seeds {args.seed}..{args.seed + args.episodes - 1}), "
               f"{result['steps_per_s']:.0f} env steps/s")
     return 0

@@ -7,7 +7,8 @@ or on-policy hybrid training". This module is that step, read top to bottom like
   on the fused simulator, whose gradients are exact). ``--unfreeze-last`` also trains f_T's last
   linear layer (3136 -> 512, "partially end-to-end"); the convolutions stay frozen.
 * **critic**: a small MLP (512 -> 64 -> 64 -> 1, tanh) on the frozen encoder's features.
-* **rollouts**: ``n_envs`` slots of :class:`vkd_env.vector.PixelBatch`, actions sampled from
+* **rollouts**: ``n_envs`` slots of :func:`vkd_env.vector.make_batch` (a builtin env's batched fast
+  renderer, or any gymnasium pixel env), actions sampled from
   softmax(logits). The frozen part of the encoder runs **once per rollout sample**, when the sample is
   collected; PPO's epochs reuse the cached tensors (features, or the 3136 conv features with
   ``--unfreeze-last``), never the encoder (tested with a hook on the convolutions).
@@ -45,9 +46,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from vkd_env.envs import ENV_IDS, THRESHOLDS
+from vkd_env.envs import spec
 from vkd_env.errors import VkdError
-from vkd_env.vector import PixelBatch
+from vkd_env.vector import make_batch
 from vkd_policy import checkpoint
 from vkd_policy.encoder import FEATURES, NatureCNN, state_sha256
 from vkd_policy.heads import HEAD_NAMES, make_head
@@ -110,7 +111,7 @@ def load_student(cfg: dict) -> tuple[Policy, str | None]:
     """The warm start (a ``vkd distill`` checkpoint composed with its teacher) or, with
     ``random_head``, a freshly initialised head on the teacher's encoder. Refuses another env's
     checkpoint and a teacher whose encoder is not the head's, before any step."""
-    env_id = ENV_IDS[cfg["env"]]
+    env_id = spec(cfg["env"]).id
     if cfg.get("student"):
         policy = load_policy(cfg["student"], teacher=cfg.get("teacher"), backend="fused")
         if policy.metadata["head"] == "teacher":
@@ -160,7 +161,7 @@ class Slots:
     encoded), each slot's return so far, and the chunk's episode seeds."""
 
     def __init__(self, env: str, frozen: Frozen, cfg: dict, chunk: int):
-        self.batch = PixelBatch(env, cfg["n_envs"])
+        self.batch = make_batch(env, cfg["n_envs"])
         self.frozen = frozen
         self.seeds = chunk_seeds(cfg["seed"], chunk)
         self.batch.reset(range(self.batch.n), [next(self.seeds) for _ in range(self.batch.n)])
@@ -401,8 +402,8 @@ def finetune(cfg: dict, progress: bool = True, recompute_features: bool = False)
     save_checkpoint(out / "final.pt", actor, encoder, policy, cfg, {"env_steps": state["env_steps"]})
     head.eval()
     final = evaluate(greedy(frozen, actor, cfg["unfreeze_last"]), cfg["env"], cfg["final_episodes"], cfg["eval_seed"])
-    threshold = THRESHOLDS[cfg["env"]]
-    reached = next((e["env_steps"] for e in state["curve"] if e["mean"] >= threshold), None)
+    threshold = spec(cfg["env"]).reward_threshold  # None for a task without one: nothing to reach
+    reached = None if threshold is None else next((e["env_steps"] for e in state["curve"] if e["mean"] >= threshold), None)
     result = {"env": cfg["env"], "head": cfg["head"], "start": state["curve"][0], "curve": state["curve"],
               "final": final["mean"], "final_std": final["std"], "final_episodes": cfg["final_episodes"],
               "threshold": threshold, "steps_to_threshold": reached, "env_steps": state["env_steps"],
@@ -427,8 +428,9 @@ def run(args: argparse.Namespace) -> int:
         raise VkdError(f"{out} already holds a finished fine-tuning", "choose another --out, raise --steps to go on "
                        "(with --force), or pass --force to write the result again")
     r = finetune(cfg)
-    reached = f"reached {r['threshold']:g} after {r['steps_to_threshold']} env steps" if r["steps_to_threshold"] is not None \
-        else f"never reached {r['threshold']:g}"
+    reached = ("no solved threshold for this task" if r["threshold"] is None else
+               f"reached {r['threshold']:g} after {r['steps_to_threshold']} env steps" if r["steps_to_threshold"] is not None
+               else f"never reached {r['threshold']:g}")
     print(f"{r['head']} on {r['env']}: start {r['start']['mean']:.1f}, final {r['final']:.1f} +- {r['final_std']:.1f} over "
           f"{r['final_episodes']} episodes after {r['env_steps']} env steps ({r['env_steps_per_s']:.0f} steps/s); {reached}; "
           f"wrote {out / 'final.pt'}")

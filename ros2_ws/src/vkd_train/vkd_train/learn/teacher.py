@@ -1,4 +1,9 @@
-"""Visual teachers: ``vkd teacher --env cartpole|acrobot --seed N --route direct|staged --out PATH``.
+"""Visual teachers: ``vkd teacher --env ENV --seed N --route direct|staged --out PATH``.
+
+``ENV``: cartpole, acrobot (the builtins, with their fast renderers) or any gymnasium id with
+``rgb_array`` rendering and discrete actions (:mod:`vkd_env.envs`; e.g. ``LunarLander-v3``). The staged
+route needs the env's vector state (a flat ``Box`` observation); its state PPO uses the RL Zoo's
+hyperparameters where the zoo has the id (``ZOO_PPO``), SB3's PPO defaults otherwise.
 
 ``staged`` (the paper's Acrobot route; vkd uses it for both envs):
 
@@ -34,9 +39,9 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from vkd_env.envs import ENV_IDS, THRESHOLDS, n_actions as actions_of
+from vkd_env.envs import ENV_IDS, _builtin, n_actions as actions_of, spec
 from vkd_env.errors import VkdError
-from vkd_env.vector import PixelBatch
+from vkd_env.vector import make_batch
 from vkd_policy.encoder import NatureCNN, state_sha256
 from vkd_policy.heads import TeacherHead
 from vkd_policy.policy import save_teacher
@@ -61,6 +66,59 @@ CHECK_TARGET = {"cartpole": 495.0, "acrobot": -78.0}
 # ... and not before this many rounds: on Acrobot, round 0 (driven by the teacher) can pass the check
 # and still fail on states only the student visits (measured: -75.9 +- 28.3 over 100 episodes)
 MIN_ROUNDS = {"cartpole": 1, "acrobot": 2}
+# RL Zoo's PPO hyperparameters (rl-baselines3-zoo hyperparams/ppo.yml; its LunarLander-v2 entry for v3,
+# whose dynamics differ only in bug fixes) for gymnasium ids vkd ships no teacher for; any other id
+# gets SB3's PPO defaults with 8 envs and 2e5 steps (DEFAULT_PPO).
+ZOO_PPO = {
+    "LunarLander-v3": dict(n_envs=16, steps=1_000_000, normalize=False,
+                           kwargs=dict(n_steps=1024, batch_size=64, gae_lambda=0.98, gamma=0.999, n_epochs=4, ent_coef=0.01)),
+    "MountainCar-v0": dict(n_envs=16, steps=1_000_000, normalize=True,
+                           kwargs=dict(n_steps=16, gae_lambda=0.98, gamma=0.99, n_epochs=4, ent_coef=0.0)),
+    "CartPole-v1": STATE_PPO["cartpole"],
+    "Acrobot-v1": STATE_PPO["acrobot"],
+}
+DEFAULT_PPO = dict(n_envs=8, steps=200_000, normalize=False, kwargs=dict(gamma=0.99))
+
+
+def state_id(env: str) -> str:
+    """The gymnasium id of the env's vector-state version (a builtin's v1 env, else the id itself)."""
+    name = _builtin(env)
+    return STATE_IDS[name] if name is not None else env
+
+
+#: ``vkd teacher --state-steps N``: the state PPO's env steps for this run (None: the table's)
+STATE_STEPS: int | None = None
+
+
+def state_ppo(env: str) -> dict:
+    name = _builtin(env)
+    cfg = STATE_PPO[name] if name is not None else ZOO_PPO.get(env, DEFAULT_PPO)
+    return cfg if STATE_STEPS is None else {**cfg, "steps": STATE_STEPS}
+
+
+def check_target(env: str) -> float:
+    """The 20-episode check a DAgger round must reach to stop early: a builtin's own, else the env's
+    reward threshold (no threshold: every round runs)."""
+    name = _builtin(env)
+    if name is not None:
+        return CHECK_TARGET[name]
+    threshold = spec(env).reward_threshold
+    return float("inf") if threshold is None else threshold
+
+
+def min_rounds(env: str) -> int:
+    name = _builtin(env)
+    return MIN_ROUNDS[name] if name is not None else 2
+
+
+def pixel_env_maker(env: str):
+    """What SB3's ``make_vec_env`` takes for the pixel env: a builtin's vkd id, else a maker of vkd/Pixels-v0."""
+    name = _builtin(env)
+    if name is not None:
+        return ENV_IDS[name]
+    import vkd_env
+
+    return lambda: vkd_env.make(env)
 
 
 def tqdm_callback(total: int, desc: str, save_to: Path | None = None, save_every: int = 0):
@@ -133,12 +191,12 @@ def state_teacher(env: str, seed: int, work: Path, log: Log) -> StateTeacher:
     from stable_baselines3.common.vec_env import VecNormalize
 
     path, norm_path = work / "state_teacher.zip", work / "state_teacher_obs_norm.json"
-    cfg = STATE_PPO[env]
+    cfg = state_ppo(env)
     if path.is_file() and (norm_path.is_file() or not cfg["normalize"]):
         log("state_teacher", status="resumed", path=str(path))
         obs_norm = {k: np.asarray(v) for k, v in json.loads(norm_path.read_text()).items()} if cfg["normalize"] else None
         return StateTeacher(PPO.load(path, device="cpu"), obs_norm)
-    venv = make_vec_env(STATE_IDS[env], n_envs=cfg["n_envs"], seed=seed)
+    venv = make_vec_env(state_id(env), n_envs=cfg["n_envs"], seed=seed)
     if cfg["normalize"]:
         venv = VecNormalize(venv, norm_obs=True, norm_reward=True, gamma=cfg["kwargs"]["gamma"])
     model = PPO("MlpPolicy", venv, seed=seed, device="cpu", verbose=0, **cfg["kwargs"])
@@ -181,7 +239,7 @@ class Student(torch.nn.Module):
 def collect(env: str, seed: int, steps: int, teacher, student: Student | None, eps: float, rng) -> tuple:
     """Roll out (teacher if student is None, else the student) with eps-random actions;
     return observations and the state teacher's logits at every visited state."""
-    batch = PixelBatch(env, 8)
+    batch = make_batch(env, 8)
     episode = 0
     states = batch.reset(range(8), [seed * 1_000_003 + k for k in range(8)])
     episode = 8
@@ -264,7 +322,7 @@ def bootstrap(env: str, seed: int, teacher, work: Path, log: Log, rounds: int, u
         if missing:
             log("bootstrap", status="warning", message=f"no saved data for rounds {missing} (an older work dir): "
                 "the aggregate continues without them")
-        if best_score >= CHECK_TARGET[env] and start_round >= min(MIN_ROUNDS[env], rounds):
+        if best_score >= check_target(env) and start_round >= min(min_rounds(env), rounds):
             return best
     for r in range(start_round, rounds):
         t0 = time.perf_counter()
@@ -289,7 +347,7 @@ def bootstrap(env: str, seed: int, teacher, work: Path, log: Log, rounds: int, u
         tmp.replace(work / f"dagger_round{r:02d}.pt")
         log("bootstrap", round=r, frames=len(all_obs), loss=round(loss, 4), check_mean=round(check["mean"], 1),
             check_std=round(check["std"], 1), wall_s=round(time.perf_counter() - t0, 1))
-        if best_score >= CHECK_TARGET[env] and r + 1 >= MIN_ROUNDS[env]:
+        if best_score >= check_target(env) and r + 1 >= min_rounds(env):
             break
     return best
 
@@ -314,7 +372,7 @@ def finetune(env: str, seed: int, student: Student, steps: int, log: Log, work: 
             return self.net(obs)
 
     vkd_env.register()
-    venv = make_vec_env(ENV_IDS[env], n_envs=8, seed=seed)
+    venv = make_vec_env(pixel_env_maker(env), n_envs=8, seed=seed)
     # the saved model belongs to the student it started from (a later run with more DAgger rounds
     # finetunes another student and must not pick this one up)
     start_id = state_sha256(student.state_dict())[:12]
@@ -352,16 +410,27 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if out.exists() and not args.force:
         raise VkdError(f"{out} already exists", "choose another --out, or pass --force to replace it")
+    task = spec(args.env)  # unknown ids, no rgb_array render, continuous actions: refused before any work
+    if args.route == "staged" and _builtin(args.env) is None:
+        import vkd_env
+
+        probe = vkd_env.make(args.env)
+        flat = probe.unwrapped.state_space is not None
+        probe.close()
+        if not flat:
+            raise VkdError(f"--route staged needs {args.env}'s vector state (a flat Box observation) for its state "
+                           "teacher, and this env has none", "use --route direct (PPO from pixels)")
     torch.set_num_threads(max(1, args.threads))
-    global PREPROCESS
+    global PREPROCESS, STATE_STEPS
     PREPROCESS = getattr(args, "preprocess", "invert_diff")  # every student, extractor and the saved teacher of this run use it
+    STATE_STEPS = getattr(args, "state_steps", None)
     work = Path(str(out) + ".work")
     log = Log(work / "log.jsonl")
     config = {"env": args.env, "seed": args.seed, "route": args.route, "rounds": args.rounds,
               "updates": args.updates, "finetune_steps": args.finetune_steps, "direct_steps": args.direct_steps}
     config["preprocess"] = PREPROCESS
     if args.route == "staged":  # a work dir's state teacher must be this one (older work dirs: another)
-        config["state_teacher"] = {k: STATE_PPO[args.env][k] for k in ("steps", "normalize")}
+        config["state_teacher"] = {k: state_ppo(args.env)[k] for k in ("steps", "normalize")}
     saved = work / "config.json"
     # --rounds, --finetune-steps and --direct-steps only bound what is still to come: a resume may
     # raise them (e.g. more DAgger rounds for a seed that missed its target); the rest must match.
@@ -378,12 +447,12 @@ def run(args: argparse.Namespace) -> int:
     env_steps = 0
     if args.route == "staged":
         teacher = state_teacher(args.env, args.seed, work, log)
-        env_steps += STATE_PPO[args.env]["steps"]
+        env_steps += state_ppo(args.env)["steps"]
         student = bootstrap(args.env, args.seed, teacher, work, log, args.rounds, args.updates)
         rounds_done = len(list(work.glob("dagger_round*.pt")))
         env_steps += 8000 + 5000 * max(rounds_done - 1, 0)
         check = evaluate(student.act, args.env, episodes=20, seed=20_000 + args.seed)
-        if check["mean"] < CHECK_TARGET[args.env] and args.finetune_steps > 0:
+        if check["mean"] < check_target(args.env) and args.finetune_steps > 0:
             tuned = finetune(args.env, args.seed, student, args.finetune_steps, log, work)
             env_steps += args.finetune_steps
             check_t = evaluate(tuned.act, args.env, episodes=20, seed=20_000 + args.seed)
@@ -391,8 +460,8 @@ def run(args: argparse.Namespace) -> int:
             if check_t["mean"] > check["mean"]:
                 student = tuned
         else:
-            log("finetune", status="skipped", reason=f"bootstrap check {check['mean']:.1f} already >= {CHECK_TARGET[args.env]}"
-                if check["mean"] >= CHECK_TARGET[args.env] else "--finetune-steps 0")
+            log("finetune", status="skipped", reason=f"bootstrap check {check['mean']:.1f} already >= {check_target(args.env)}"
+                if check["mean"] >= check_target(args.env) else "--finetune-steps 0")
     else:
         student = direct(args.env, args.seed, args.direct_steps, log, work)
         env_steps += args.direct_steps
@@ -403,7 +472,7 @@ def run(args: argparse.Namespace) -> int:
                and e.get("status") != "resumed") + final["wall_s"]
     config.update(env_steps=env_steps, wall_s=round(wall, 1), eval_mean=final["mean"], eval_std=final["std"],
                   eval_seed=args.eval_seed, threads=args.threads)
-    save_teacher(out, student.encoder, student.head, ENV_IDS[args.env], config)
+    save_teacher(out, student.encoder, student.head, task.id, config)
     log("done", out=str(out), eval_mean=round(final["mean"], 2), eval_std=round(final["std"], 2), env_steps=env_steps,
-        wall_s=round(wall, 1), solved=final["mean"] >= THRESHOLDS[args.env])
+        wall_s=round(wall, 1), solved=None if task.reward_threshold is None else final["mean"] >= task.reward_threshold)
     return 0

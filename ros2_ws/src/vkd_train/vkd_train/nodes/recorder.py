@@ -85,7 +85,7 @@ class RecorderNode(Node):
         import torch
 
         torch.set_num_threads(1)
-        from vkd_env.envs import ENV_IDS
+        from vkd_env.envs import frame_tag, spec
         from vkd_policy import load_policy
         from vkd_train.bags.writer import KDBagWriter
 
@@ -94,12 +94,13 @@ class RecorderNode(Node):
             raise VkdError("recorder needs -p teacher:=PATH and -p out:=BAG_DIR")
         self.policy = load_policy(teacher, expect_head="teacher")
         self.env_id = str(self.policy.metadata["env_id"])
-        names = [name for name, env_id in ENV_IDS.items() if env_id == self.env_id]
-        if not names:
-            raise VkdError(f"{teacher} is a teacher for {self.env_id}, which no env_node serves",
-                           f"pass a teacher for one of {', '.join(ENV_IDS.values())}")
-        # env_node stamps its frames vkd/<env>/<episode>/<t> and its episode results hardware_id=<env id>
-        self.frame_prefix = f"vkd/{names[0]}/"
+        try:
+            spec(self.env_id)
+        except VkdError as error:
+            raise VkdError(f"{teacher} is a teacher for {self.env_id}, which no env_node here serves: {error.problem}",
+                           error.fix) from None
+        # env_node stamps its frames vkd/<tag>/<episode>/<t> and its episode results hardware_id=<env id>
+        self.frame_prefix = f"vkd/{frame_tag(self.env_id)}/"
         self.episodes, self.min_steps, self.max_pending = p["episodes"], p["min_steps"], p["max_pending"]
         encoded = p["provenance_b64"]
         try:

@@ -106,6 +106,9 @@ def test_the_budget_claims_decide_as_documented():
     # angle spread wide at the low budgets only
     wide = _grid(steady, lambda b, t, r: 490 + (0 if b == "full" else (-1) ** (t + r) * 8 * (t + 1)), steady)
     assert _verdicts(wide)["Angle VQC"] == "holds"
+    # an amplitude head that is poor at every budget is neither viable nor data-hungry
+    poor = _grid(steady, steady, lambda b, t, r: 300 + (t + r) % 3)
+    assert _verdicts(poor)["Amplitude VQC"] == "does not hold"
     # D8 falls at 1k: not insensitive
     falls = _grid(lambda b, t, r: 400 + t if b == 1000 else steady(b, t, r), steady, steady)
     assert _verdicts(falls)["Classical D8"] == "does not hold"

@@ -36,6 +36,8 @@ LABELS = {"d512": "Classical (D512)", "d16": "Classical (D16)", "d8": "Classical
           "angle": "Angle VQC (8Q)", "amplitude": "Amplitude VQC (9Q)"}
 ENV_LABELS = {"cartpole": "CartPole Pixels", "acrobot": "Acrobot Pixels"}
 THRESHOLDS = {"cartpole": 475.0, "acrobot": -100.0}
+#: claims(): a full-budget mean this share of |threshold| below the threshold still counts as viable
+VIABLE = 0.2
 
 
 def collect(root: Path) -> list[dict]:
@@ -165,8 +167,10 @@ def claims(rows: list[dict], bt: list[dict]) -> list[dict]:
     """The paper's budget claims, per env, each with a verdict (holds / partly / does not hold /
     untested) and the numbers behind it:
 
-    1. *Amplitude VQC is viable but data-hungry*: viable = its full-budget CI above the threshold;
-       data-hungry = it needs a larger budget than Classical D8 to get its CI above the threshold,
+    1. *Amplitude VQC is viable but data-hungry*: viable = its full-budget mean within 20 % of |threshold|
+       of the solved threshold or above it (CartPole >= 380, Acrobot >= -120: the paper calls its
+       396.7 and -81.5 viable);
+       data-hungry = it gets its CI above the threshold at some budget, a larger one than Classical D8 needs,
        or its gap to D8 widens significantly from the full to the smallest budget (the paired
        difference (amplitude - D8) at the smallest budget minus the same at the full budget, over
        matching teachers and replicas: negative with p < 0.05, one-sample t-test). A constant
@@ -196,14 +200,17 @@ def claims(rows: list[dict], bt: list[dict]) -> list[dict]:
         # 1. amplitude
         if (env, "amplitude", "full") in cell:
             amp = cell[(env, "amplitude", "full")]
-            viable = amp["above_threshold"]
+            viable = amp["mean"] >= thr - VIABLE * abs(thr)
             d, p, n = _widening(rows, env, budgets[0])
-            later = rank(solved.get((env, "amplitude"))) > rank(solved.get((env, "d8")))
+            # needing a larger budget than D8 means reaching the threshold at some budget, later than D8
+            later = solved.get((env, "amplitude")) is not None and \
+                rank(solved.get((env, "amplitude"))) > rank(solved.get((env, "d8")))
             widens = not np.isnan(p) and p < 0.05 and d < 0
             hungry = later or widens
             verdict = "holds" if viable and hungry else ("partly" if viable or hungry else "does not hold")
             out.append({"env": env, "claim": "Amplitude VQC is viable but data-hungry", "verdict": verdict, "evidence":
-                        f"full-budget CI [{amp['ci_low']:.1f}, {amp['ci_high']:.1f}] {'above' if viable else 'not above'} {thr:g}; "
+                        f"full-budget mean {amp['mean']:.1f} (CI [{amp['ci_low']:.1f}, {amp['ci_high']:.1f}]), viable from "
+                        f"{thr - VIABLE * abs(thr):g}: {'yes' if viable else 'no'}; "
                         f"smallest budget with CI above it: amplitude {_label(solved[(env, 'amplitude')]) if solved.get((env, 'amplitude')) is not None else 'none'}, "
                         f"D8 {_label(solved[(env, 'd8')]) if solved.get((env, 'd8')) is not None else 'none'}; "
                         f"gap to D8 at {_label(budgets[0])} minus at full: {d:+.1f} (paired over {n}, p = {p:.3g})"})

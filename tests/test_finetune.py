@@ -103,6 +103,7 @@ def test_same_seed_same_numbers_and_a_resumed_run_equals_an_uninterrupted_one(tm
     (tmp_path / "b" / "result.json").unlink()
     (tmp_path / "b" / "final.pt").unlink()
     c = ft.finetune(_cfg(tmp_path / "b"), progress=False)
+    assert c["resumed_from_chunk"] == 1 and a["resumed_from_chunk"] == 0  # it did continue from the saved chunk
     assert c["curve"] == a["curve"] and c["train_returns"] == a["train_returns"] and c["stats"] == a["stats"]
     for k, v in _weights(tmp_path / "a").items():
         assert torch.equal(v, _weights(tmp_path / "b")[k]), k
@@ -210,3 +211,47 @@ def test_the_warmstart_grid_runs_resumes_refuses_a_missing_student_and_reports_c
     bad = subprocess.run(vkd, capture_output=True, text=True, timeout=300)
     assert bad.returncode == 2 and "does not exist" in bad.stderr and "Traceback" not in bad.stderr, bad.stderr
     assert not (tmp_path / "ws2").exists()
+
+
+def test_steps_may_grow_on_a_resume_and_give_the_longer_run_a_damaged_chunk_is_refused(tmp_path):
+    long = ft.finetune(_cfg(tmp_path / "long", steps=512), progress=False)
+    ft.finetune(_cfg(tmp_path / "grown", steps=256), progress=False)  # one chunk, then asked for two
+    grown = ft.finetune(_cfg(tmp_path / "grown", steps=512), progress=False)
+    assert grown["resumed_from_chunk"] == 1 and grown["curve"] == long["curve"] and grown["stats"] == long["stats"]
+    assert (tmp_path / "long/best.pt").is_file()  # written at the start, so there always is one
+    with pytest.raises(VkdError, match="more than --steps"):
+        ft.finetune(_cfg(tmp_path / "grown", steps=256), progress=False)
+    chunk = tmp_path / "grown/work/chunk2.pt"
+    chunk.write_bytes(chunk.read_bytes()[:1000])
+    with pytest.raises(VkdError, match="chunk2.pt is damaged"):
+        ft.finetune(_cfg(tmp_path / "grown", steps=512), progress=False)
+    (tmp_path / "grown/work/config.json").write_text("{not json")
+    with pytest.raises(VkdError, match="not valid JSON"):
+        ft.finetune(_cfg(tmp_path / "grown", steps=512), progress=False)
+
+
+def test_a_random_head_follows_the_seed(tmp_path):
+    def start(out, seed):
+        cfg = {**_cfg(out, steps=256, seed=seed), "student": None, "random_head": "angle",
+               "teacher": str(paths.default_teacher_path("acrobot"))}
+        return ft.finetune(cfg, progress=False)
+
+    torch.manual_seed(123)  # the process's random state before the run must not matter
+    a = start(tmp_path / "a", 5)
+    torch.rand(7)
+    b = start(tmp_path / "b", 5)
+    c = start(tmp_path / "c", 6)
+    wa, wb, wc = (torch.load(tmp_path / x / "best.pt", weights_only=True)["head"] for x in "abc")
+    assert all(torch.equal(wa[k], wb[k]) for k in wa) and a["curve"] == b["curve"]
+    assert not torch.equal(wa["weights"], wc["weights"])
+
+
+def test_a_self_contained_checkpoint_fine_tuned_again_loads_and_a_wrong_teacher_is_refused(tmp_path):
+    ft.finetune(_cfg(tmp_path / "u", env="cartpole", head="d8", steps=256, unfreeze_last=True), progress=False)
+    again = _cfg(tmp_path / "v", env="cartpole", head="d8", steps=256, student=str(tmp_path / "u/final.pt"))
+    ft.finetune(again, progress=False)
+    tuned = load_policy(tmp_path / "v/final.pt")  # it carries the encoder it was trained on
+    assert tuned.metadata["encoder_sha256"] == load_policy(tmp_path / "u/final.pt").metadata["encoder_sha256"]
+    assert tuned.metadata["teacher_encoder_sha256"] == load_policy(paths.default_teacher_path("cartpole")).metadata["encoder_sha256"]
+    with pytest.raises(VkdError, match="encoder mismatch"):
+        load_policy(tmp_path / "u/final.pt", teacher=paths.default_teacher_path("acrobot"))

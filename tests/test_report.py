@@ -144,3 +144,30 @@ def test_feature_statistics_on_known_features():
     only_norm = np.zeros((n, 512))
     only_norm[:, 3] = 1.0 + actions
     assert statistics(only_norm, actions)["probe_direction"] == 0.5
+
+
+def test_untested_claims_say_why_and_bad_results_are_named(tmp_path):
+    two = [r for r in _grid(steady, steady, steady) if r["teacher_seed"] < 2]
+    assert {c["verdict"] for c in rp.claims(two, rp.budget_table(two))} == {"untested"}
+    # equal non-zero differences at every pair are a widening (p = 0), not "no evidence"
+    hungry = _grid(steady, steady, lambda b, t, r: 470 if b == 1000 else 490)
+    assert _verdicts(hungry)["Amplitude VQC"] == "holds"
+    bad = tmp_path / "runs/x/result.json"
+    bad.parent.mkdir(parents=True)
+    bad.write_text('{"env": "cartpole"')
+    with pytest.raises(rp.VkdError, match="not a readable result"):
+        rp.report(tmp_path / "runs", tmp_path / "out")
+    bad.write_text('{"env": "cartpole", "head": "d8"}')
+    with pytest.raises(rp.VkdError, match="is not a vkd result"):
+        rp.report(tmp_path / "runs", tmp_path / "out")
+
+
+def test_a_report_of_a_task_without_a_builtin_threshold_renders(tmp_path):
+    rows = _copy_raw(tmp_path, lambda f: "acrobot" in f.parts and "budget16000" not in f.parts)
+    for f in rows.rglob("result.json"):
+        r = json.loads(f.read_text())
+        r["env"] = "toyenv:ToyReach-v0"
+        f.write_text(json.dumps(r))
+    out = rp.report(rows, tmp_path / "out")
+    assert out["table2"] and all(r["env"] == "toyenv:ToyReach-v0" for r in out["table2"])
+    assert "toyenv:ToyReach-v0" in (tmp_path / "out/table2.md").read_text()

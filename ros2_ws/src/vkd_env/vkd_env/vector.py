@@ -56,7 +56,10 @@ class GymBatch:
     """K copies of a generic pixel env (:class:`vkd_env.envs.GymPixelEnv` over any gymnasium id) with
     :class:`PixelBatch`'s interface: explicit seeded resets, ``obs`` [K, 4, 84, 84], ``states``. Each slot
     renders through the wrapped env's own ``render()`` (the contract's frame), one after another; the
-    time limit is the wrapped env's (``truncated``)."""
+    time limit is the wrapped env's (``truncated``), and an id without one is cut after
+    ``NO_LIMIT_STEPS`` steps (so an evaluation always ends)."""
+
+    NO_LIMIT_STEPS = 10_000
 
     def __init__(self, env: str, n: int, **env_kwargs):
         from vkd_env.envs import GymPixelEnv
@@ -68,6 +71,7 @@ class GymBatch:
         self.t = np.zeros(n, dtype=np.int64)
         self.n_actions = self.envs[0].n_actions
         self._state: list = [None] * n
+        self.limit = self.envs[0].max_episode_steps or self.NO_LIMIT_STEPS
 
     def states(self, idx) -> np.ndarray:
         """The wrapped envs' last observations (a flat Box state), as float64 rows."""
@@ -92,6 +96,7 @@ class GymBatch:
             self.obs[i], reward[k], term[k], trunc[k], info = self.envs[i].step(int(a))
             self._state[i] = info.get("state")
             self.t[i] += 1
+            trunc[k] |= self.t[i] >= self.limit
         state = None if self._state[slots[0]] is None else np.array([self._state[i] for i in slots], np.float32)
         return state, reward, term, trunc
 

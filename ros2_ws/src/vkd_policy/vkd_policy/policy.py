@@ -82,6 +82,12 @@ def load_policy(path: str | Path, teacher: str | Path | None = None, backend: st
                        "use a checkpoint trained for this environment")
     if ckpt.encoder is not None:  # a teacher, or a head fine-tuned with its encoder (vkd finetune --unfreeze-last)
         encoder = _encoder_from(ckpt)
+        if teacher is not None and meta["head"] != "teacher" and meta.get("teacher_encoder_sha256"):
+            named = checkpoint.load(teacher).metadata["encoder_sha256"]
+            if named != meta["teacher_encoder_sha256"]:
+                raise VkdError(f"encoder mismatch: {path} was fine-tuned from a teacher with encoder "
+                               f"{meta['teacher_encoder_sha256'][:12]}..., {teacher} holds {named[:12]}...",
+                               "pass the teacher it was fine-tuned from (or none: the checkpoint carries its encoder)")
     else:
         if teacher is None and not meta.get("teacher"):
             raise VkdError(f"{path} is a {meta['head']!r} head checkpoint that names no teacher", "pass teacher=")

@@ -239,7 +239,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--n-envs", type=POSITIVE_INT, default=None, help="parallel env slots (default 8)")
     p.add_argument("--n-steps", type=POSITIVE_INT, default=None, help="steps per slot per PPO update (default 128)")
     p.add_argument("--epochs", type=POSITIVE_INT, default=None, help="PPO epochs per update (default 4)")
-    p.add_argument("--minibatch", type=POSITIVE_INT, default=None, help="samples per Adam step (default 256)")
+    p.add_argument("--minibatch", type=_number(int, 2, "at least 2 (advantages are normalised per minibatch)"), default=None,
+                   help="samples per Adam step (default 256)")
     p.add_argument("--lr", type=POSITIVE, default=None, help="Adam learning rate of the actor's classical layers (default 3e-4)")
     p.add_argument("--lr-circuit", type=POSITIVE, default=None, help="... of a VQC's angles and read-out (default 3e-3)")
     p.add_argument("--lr-critic", type=POSITIVE, default=None, help="... of the critic (default 1e-3)")

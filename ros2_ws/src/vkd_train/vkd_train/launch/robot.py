@@ -32,6 +32,9 @@ def run(args: argparse.Namespace) -> int:
     from vkd_policy import paths
     from vkd_train.launch.ros_eval import RosLoop
 
+    from vkd_env.envs import spec
+
+    spec(args.env)  # an unknown id, no rgb_array render, continuous actions: refused before any node starts
     namespace = check_namespace(args.namespace)
     if args.episodes < 0:
         raise VkdError(f"--episodes {args.episodes} is negative", "pass --episodes N, or 0 to run until Ctrl-C")

@@ -60,6 +60,8 @@ def evaluate(act: ActFn, env: str, episodes: int = 100, seed: int = 0, n_envs: i
         active = still
     if bar is not None:
         bar.close()
+    if hasattr(batch, "close"):
+        batch.close()
     wall = time.perf_counter() - start
     return {"env": env, "episodes": episodes, "seed": seed, "mean": float(returns.mean()), "std": float(returns.std()),
             "returns": returns.tolist(), "lengths": lengths.tolist(), "steps": int(steps), "wall_s": wall,

@@ -122,6 +122,7 @@ def load_student(cfg: dict) -> tuple[Policy, str | None]:
         if not cfg.get("teacher"):
             raise VkdError("--random-head needs --teacher", "pass the teacher whose frozen encoder the head sits on")
         teacher = load_policy(cfg["teacher"], expect_head="teacher")
+        torch.manual_seed(cfg["seed"])  # the fresh head's weights follow --seed
         head = make_head(cfg["random_head"], teacher.n_actions, backend="fused")
         policy = Policy(teacher.encoder, head, {**teacher.metadata, "head": cfg["random_head"], "teacher": cfg["teacher"]})
         source = None
@@ -287,7 +288,7 @@ def _identity(cfg: dict, policy: Policy, student_path: str | None) -> dict:
     """What a work folder must match to be resumed: the configuration and the exact starting weights."""
     from vkd_train.bags.provenance import file_sha256
 
-    same = {k: v for k, v in cfg.items() if k not in GROWABLE and k not in ("student", "teacher")}
+    same = {k: v for k, v in cfg.items() if k not in GROWABLE and k not in ("student", "teacher", "out")}
     same["student_sha256"] = file_sha256(Path(student_path)) if student_path else None
     same["encoder_sha256"] = policy.metadata["encoder_sha256"]
     return same
@@ -299,14 +300,39 @@ def save_checkpoint(path: Path, actor: Actor, encoder: NatureCNN, policy: Policy
     meta = {"head": cfg["head"], "n_actions": policy.n_actions, "env_id": policy.metadata["env_id"],
             "teacher": policy.metadata.get("teacher", ""), "preprocess": encoder.preprocess,
             "observation": policy.contract.to_dict(), "config": {**cfg, **extra}}
-    if not cfg["unfreeze_last"]:
+    own = "teacher_encoder_sha256" in policy.metadata  # the student came with its own (tuned) encoder
+    if not cfg["unfreeze_last"] and not own:
         meta["encoder_sha256"] = policy.metadata["encoder_sha256"]
         return checkpoint.save(path, meta, actor.head.state_dict())
     tuned = NatureCNN(preprocess=encoder.preprocess)
     tuned.load_state_dict(encoder.state_dict())
-    tuned.linear[0].load_state_dict(actor.last.state_dict())
-    meta["teacher_encoder_sha256"] = policy.metadata["encoder_sha256"]
+    if actor.last is not None:
+        tuned.linear[0].load_state_dict(actor.last.state_dict())
+    meta["teacher_encoder_sha256"] = policy.metadata.get("teacher_encoder_sha256", policy.metadata["encoder_sha256"])
     return checkpoint.save(path, meta, actor.head.state_dict(), tuned.state_dict())
+
+
+def _load_chunk(path: Path, actor: Actor, critic: Critic, opt, gen: torch.Generator) -> dict:
+    """Restore a saved chunk; a damaged or foreign file is refused by name (never a raw traceback)."""
+    from vkd_policy.checkpoint import _check_zip
+
+    fix = f"remove {path} (the run resumes from the chunk before it) or the whole work folder"
+    try:
+        _check_zip(path)  # structure and CRCs: a truncated or bit-flipped file is named as such
+    except VkdError as error:
+        raise VkdError(f"saved chunk {path} is damaged: {error.problem}", fix) from None
+    try:
+        blob = torch.load(path, map_location="cpu", weights_only=True)
+        actor.load_state_dict(blob["actor"])
+        critic.load_state_dict(blob["critic"])
+        opt.load_state_dict(blob["opt"])
+        gen.set_state(blob["gen"])
+        state = json.loads(blob["state"])
+        if not isinstance(state, dict) or not isinstance(state.get("chunk"), int):
+            raise ValueError("no chunk count")
+        return state
+    except Exception as error:  # noqa: BLE001 - any unreadable chunk is the user's to remove
+        raise VkdError(f"saved chunk {path} cannot be resumed ({type(error).__name__}: {str(error)[:200]})", fix) from None
 
 
 def finetune(cfg: dict, progress: bool = True, recompute_features: bool = False) -> dict:
@@ -323,8 +349,16 @@ def finetune(cfg: dict, progress: bool = True, recompute_features: bool = False)
     work = out / "work"
     identity = _identity(cfg, policy, student_path)
     saved = work / "config.json"
+    if not saved.is_file() and list(work.glob("chunk*.pt")):
+        raise VkdError(f"{work} holds saved chunks but no config.json: which run they belong to is unknown",
+                       f"remove {work} to start over")
     if saved.is_file():
-        before = json.loads(saved.read_text())
+        try:
+            before = json.loads(saved.read_text())
+        except ValueError as error:
+            raise VkdError(f"{saved} is not valid JSON ({error})", f"remove {work} to start over") from None
+        if not isinstance(before, dict):
+            raise VkdError(f"{saved} is not a vkd finetune configuration", f"remove {work} to start over")
         if before != identity:
             diff = sorted(k for k in set(before) | set(identity) if before.get(k) != identity.get(k))
             raise VkdError(f"{work} holds a fine-tuning with another configuration (differs in {', '.join(diff)})",
@@ -354,18 +388,19 @@ def finetune(cfg: dict, progress: bool = True, recompute_features: bool = False)
         head.train()
         return {"env_steps": state["env_steps"], "mean": r["mean"], "std": r["std"]}
 
-    done = sorted(work.glob("chunk*.pt"), key=lambda p: int(p.stem[5:]))
+    done = sorted((p for p in work.glob("chunk*.pt") if p.stem[5:].isdigit()), key=lambda p: int(p.stem[5:]))
+    resumed_from = 0
     if done:
-        blob = torch.load(done[-1], map_location="cpu", weights_only=True)
-        actor.load_state_dict(blob["actor"])
-        critic.load_state_dict(blob["critic"])
-        opt.load_state_dict(blob["opt"])
-        gen.set_state(blob["gen"])
-        state = json.loads(blob["state"])
+        state = _load_chunk(done[-1], actor, critic, opt, gen)
+        resumed_from = state["chunk"]
+        if state["chunk"] > chunks:
+            raise VkdError(f"{work} already holds {state['chunk']} chunks ({state['env_steps']} env steps), more than "
+                           f"--steps {cfg['steps']} asks for", "pass at least the --steps of the saved run (it may only grow)")
         if progress:
             print(f"[finetune] resuming after chunk {state['chunk']} ({state['env_steps']} env steps) from {work}")
-    elif not state["curve"]:
+    else:
         state["curve"].append(evaluate_now())
+        save_checkpoint(out / "best.pt", actor, encoder, policy, cfg, {"env_steps": 0})  # the start, until beaten
     bar = None
     if progress:
         from tqdm import tqdm
@@ -385,6 +420,8 @@ def finetune(cfg: dict, progress: bool = True, recompute_features: bool = False)
             if bar is not None:
                 bar.update(per_update)
         state["train_returns"].append(slots.finished)
+        if hasattr(slots.batch, "close"):
+            slots.batch.close()
         state["wall_s"] += time.perf_counter() - t0
         state["chunk"] = c + 1
         state["curve"].append(evaluate_now())
@@ -394,8 +431,7 @@ def finetune(cfg: dict, progress: bool = True, recompute_features: bool = False)
         torch.save({"actor": actor.state_dict(), "critic": critic.state_dict(), "opt": opt.state_dict(),
                     "gen": gen.get_state(), "state": json.dumps(state)}, tmp)
         tmp.replace(work / f"chunk{c + 1}.pt")
-        best = max(state["curve"], key=lambda e: e["mean"])
-        if best is state["curve"][-1]:
+        if state["curve"][-1]["mean"] > max(e["mean"] for e in state["curve"][:-1]):
             save_checkpoint(out / "best.pt", actor, encoder, policy, cfg, {"env_steps": state["env_steps"]})
     if bar is not None:
         bar.close()
@@ -408,7 +444,7 @@ def finetune(cfg: dict, progress: bool = True, recompute_features: bool = False)
               "final": final["mean"], "final_std": final["std"], "final_episodes": cfg["final_episodes"],
               "threshold": threshold, "steps_to_threshold": reached, "env_steps": state["env_steps"],
               "train_seconds": state["wall_s"], "env_steps_per_s": state["env_steps"] / max(state["wall_s"], 1e-9),
-              "train_returns": state["train_returns"], "stats": state["stats"],
+              "train_returns": state["train_returns"], "stats": state["stats"], "resumed_from_chunk": resumed_from,
               "student": {"path": student_path, "sha256": identity["student_sha256"]},
               "encoder_sha256": policy.metadata["encoder_sha256"], "config": cfg}
     tmp = out / "result.json.tmp"

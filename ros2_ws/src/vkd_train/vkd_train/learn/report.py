@@ -38,12 +38,14 @@ ENV_LABELS = {"cartpole": "CartPole Pixels", "acrobot": "Acrobot Pixels"}
 THRESHOLDS = {"cartpole": 475.0, "acrobot": -100.0}
 #: claims(): a full-budget mean this share of |threshold| below the threshold still counts as viable
 VIABLE = 0.2
+#: cluster_ci(): fewer teachers than this give no CI (and no 'above threshold')
+MIN_TEACHERS = 3
 
 
 def collect(root: Path) -> list[dict]:
     rows = []
     for f in sorted(root.rglob("result.json")):
-        r = json.loads(f.read_text())
+        r = _read_result(f)
         if is_finetune_result(r):  # a `vkd finetune` result: finetune_report's
             continue
         budget = r["config"].get("budget")
@@ -53,6 +55,21 @@ def collect(root: Path) -> list[dict]:
                 teacher_seed = int(part[7:])
         rows.append({**r, "budget": budget, "teacher_seed": teacher_seed, "replica": r["config"]["seed"], "file": str(f)})
     return rows
+
+
+def _read_result(f: Path) -> dict:
+    """One result.json, or a VkdError naming the file (truncated, not JSON, not a vkd result)."""
+    try:
+        r = json.loads(f.read_text())
+    except (OSError, UnicodeDecodeError, ValueError) as error:
+        raise VkdError(f"{f} is not a readable result ({type(error).__name__}: {error})",
+                       "remove it (its run is redone by rerunning the sweep) or repair it") from None
+    need = ("curve", "steps_to_threshold", "env", "head", "config") if isinstance(r, dict) and "curve" in r else \
+        ("env", "head", "selected", "final", "config", "dataset")
+    if not isinstance(r, dict) or any(k not in r for k in need) or not isinstance(r["config"], dict):
+        raise VkdError(f"{f} is not a vkd result (it lacks {', '.join(k for k in need if not isinstance(r, dict) or k not in r)})",
+                       "keep only vkd's result.json files under the results folder")
+    return r
 
 
 def bootstrap_ci(values, n: int = 10_000, seed: int = 0) -> tuple[float, float]:
@@ -81,6 +98,24 @@ def fmt(mean: float, sd: float, digits: int = 1) -> str:
     return f"{mean:.{digits}f} ± {sd:.{digits}f}"
 
 
+def threshold_of(env: str) -> float | None:
+    """The solved threshold of an env: the builtins' (475, -100), else its gymnasium ``reward_threshold``
+    (None when it has none or cannot be made here: no threshold line, no 'above threshold')."""
+    if env in THRESHOLDS:
+        return THRESHOLDS[env]
+    try:
+        from vkd_env.envs import spec
+
+        return spec(env).reward_threshold
+    except Exception:  # noqa: BLE001 - a report of results from elsewhere still renders
+        return None
+
+
+def _above(value: float, env: str) -> bool:
+    thr = threshold_of(env)
+    return thr is not None and not np.isnan(value) and value >= thr
+
+
 def _envs(rows: list[dict]) -> list[str]:
     """The envs present, in the paper's order first."""
     found = {r["env"] for r in rows}
@@ -89,9 +124,9 @@ def _envs(rows: list[dict]) -> list[str]:
 
 def cluster_ci(groups: dict, n: int = 10_000, seed: int = 0) -> tuple[float, float]:
     """95 % bootstrap CI of the mean over ``{teacher: [values of its replicas]}``: teachers are
-    resampled with replacement, each bringing all its replicas; nan with fewer than 2 teachers."""
-    keys = sorted(groups)
-    if len(keys) < 2:
+    resampled with replacement, each bringing all its replicas; nan with fewer than ``MIN_TEACHERS``."""
+    keys = sorted(groups, key=str)
+    if len(keys) < MIN_TEACHERS:  # two teachers' "CI" would be the range of their two means
         return float("nan"), float("nan")
     rng = np.random.default_rng(seed)
     sums = np.array([np.sum(groups[k]) for k in keys])
@@ -125,8 +160,8 @@ def budget_table(rows: list[dict]) -> list[dict]:
                             "steps": float(np.mean([r["dataset"]["steps"] for r in rs])), "n": len(rs),
                             "teachers": len(groups), "mean": float(vals.mean()),
                             "sd": float(vals.std(ddof=1)) if len(rs) > 1 else 0.0, "ci_low": lo, "ci_high": hi,
-                            "above_threshold": bool(lo >= THRESHOLDS[env]) if not np.isnan(lo) else False,
-                            "solved_share": float((vals >= THRESHOLDS[env]).mean())})
+                            "above_threshold": _above(lo, env),
+                            "solved_share": float((vals >= threshold_of(env)).mean()) if threshold_of(env) is not None else float("nan")})
     return out
 
 
@@ -151,16 +186,24 @@ def _widening(rows: list[dict], env: str, budget) -> tuple[float, float, int]:
                 if r["env"] == env and r["head"] == head and _budget_of(r) == b}
 
     a, d, af, df = by("amplitude", budget), by("d8", budget), by("amplitude", "full"), by("d8", "full")
-    keys = sorted(set(a) & set(d) & set(af) & set(df))
-    if len(keys) < 2:
-        return float("nan"), float("nan"), len(keys)
-    dd = np.array([(a[k] - d[k]) - (af[k] - df[k]) for k in keys])
-    p = 1.0 if np.allclose(dd, dd[0]) else float(stats.ttest_1samp(dd, 0.0).pvalue)
-    return float(dd.mean()), p, len(keys)
+    keys = sorted(set(a) & set(d) & set(af) & set(df), key=str)
+    per_teacher = defaultdict(list)  # replicas of one teacher are not independent: one number per teacher
+    for k in keys:
+        per_teacher[k[0]].append((a[k] - d[k]) - (af[k] - df[k]))
+    if len(per_teacher) < 2:
+        return float("nan"), float("nan"), len(per_teacher)
+    dd = np.array([np.mean(v) for v in per_teacher.values()])
+    if np.allclose(dd, dd[0]):  # no spread: the difference is what it is, exactly
+        return float(dd.mean()), (1.0 if abs(dd[0]) < 1e-9 else 0.0), len(dd)
+    return float(dd.mean()), float(stats.ttest_1samp(dd, 0.0).pvalue), len(dd)
 
 
 def _label(b) -> str:
-    return "full" if b == "full" else (f"{b // 1000}k" if b % 1000 == 0 else str(b))
+    return "full" if b == "full" else (f"{b // 1000}k" if b % 1000 == 0 and b >= 1000 else str(b))
+
+
+CLAIMS = ("Amplitude VQC is viable but data-hungry", "Angle VQC is more variable at low budgets",
+          "Classical D8 is insensitive to the budget")
 
 
 def claims(rows: list[dict], bt: list[dict]) -> list[dict]:
@@ -172,13 +215,17 @@ def claims(rows: list[dict], bt: list[dict]) -> list[dict]:
        396.7 and -81.5 viable);
        data-hungry = it gets its CI above the threshold at some budget, a larger one than Classical D8 needs,
        or its gap to D8 widens significantly from the full to the smallest budget (the paired
-       difference (amplitude - D8) at the smallest budget minus the same at the full budget, over
-       matching teachers and replicas: negative with p < 0.05, one-sample t-test). A constant
-       offset at every budget is not data hunger.
+       difference (amplitude - D8) at the smallest budget minus the same at the full budget, averaged
+       over each teacher's replicas, over the teachers: negative with p < 0.05, one-sample t-test). A
+       constant offset at every budget is not data hunger.
     2. *Angle VQC is more variable at low budgets*: its SD over teachers x replicas exceeds D8's at
-       every budget below the full one's half, significantly (Brown-Forsythe, p < 0.05) at one at least.
+       every budget up to half the full one, significantly at one at least (Brown-Forsythe over the runs,
+       p below 0.05 divided by the number of those budgets: Bonferroni).
     3. *Classical D8 is insensitive to the budget*: its CI lies above the threshold at every budget and
        its mean at no budget falls more than 5 % of |full-budget mean| (CartPole: 25) below the full-budget mean.
+
+    A claim whose inputs are missing gets the verdict ``untested`` with the reason (an env without a
+    solved threshold, fewer than ``MIN_TEACHERS`` teachers, no budget up to half the full one).
     """
     from scipy import stats
 
@@ -189,7 +236,14 @@ def claims(rows: list[dict], bt: list[dict]) -> list[dict]:
         budgets = sorted({r["budget"] for r in bt if r["env"] == env and r["budget"] != "full"})
         if not budgets or not all((env, h, "full") in cell for h in ("d8",)):
             continue
-        thr = THRESHOLDS[env]
+        thr = threshold_of(env)
+        teachers = len({r["teacher_seed"] for r in rows if r["env"] == env})
+        why = ("no solved threshold" if thr is None else
+               f"{teachers} teachers (a CI needs {MIN_TEACHERS})" if teachers < MIN_TEACHERS else None)
+        if why is not None:
+            for claim in CLAIMS:
+                out.append({"env": env, "claim": claim, "verdict": "untested", "evidence": why})
+            continue
         full_steps = cell[(env, "d8", "full")]["steps"]
         low = [b for b in budgets if b <= full_steps / 2]
         order = budgets + ["full"]
@@ -208,13 +262,16 @@ def claims(rows: list[dict], bt: list[dict]) -> list[dict]:
             widens = not np.isnan(p) and p < 0.05 and d < 0
             hungry = later or widens
             verdict = "holds" if viable and hungry else ("partly" if viable or hungry else "does not hold")
-            out.append({"env": env, "claim": "Amplitude VQC is viable but data-hungry", "verdict": verdict, "evidence":
+            out.append({"env": env, "claim": CLAIMS[0], "verdict": verdict, "evidence":
                         f"full-budget mean {amp['mean']:.1f} (CI [{amp['ci_low']:.1f}, {amp['ci_high']:.1f}]), viable from "
                         f"{thr - VIABLE * abs(thr):g}: {'yes' if viable else 'no'}; "
                         f"smallest budget with CI above it: amplitude {_label(solved[(env, 'amplitude')]) if solved.get((env, 'amplitude')) is not None else 'none'}, "
                         f"D8 {_label(solved[(env, 'd8')]) if solved.get((env, 'd8')) is not None else 'none'}; "
                         f"gap to D8 at {_label(budgets[0])} minus at full: {d:+.1f} (paired over {n}, p = {p:.3g})"})
         # 2. angle
+        if (env, "angle", "full") in cell and not low:
+            out.append({"env": env, "claim": CLAIMS[1], "verdict": "untested",
+                        "evidence": f"no budget up to half the full one ({full_steps / 2:.0f} steps)"})
         if (env, "angle", "full") in cell and low:
             parts, bigger, significant = [], True, False
             for b in low:
@@ -226,10 +283,11 @@ def claims(rows: list[dict], bt: list[dict]) -> list[dict]:
                 p = 1.0 if np.allclose(a_vals, a_vals[0]) and np.allclose(d_vals, d_vals[0]) else \
                     float(stats.levene(a_vals, d_vals, center="median").pvalue)
                 bigger &= sa > sd
-                significant |= sa > sd and p < 0.05
+                significant |= sa > sd and p < 0.05 / len(low)
                 parts.append(f"{_label(b)}: SD {sa:.1f} vs {sd:.1f} (p = {p:.3g})")
             verdict = "holds" if bigger and significant else ("partly" if bigger or significant else "does not hold")
-            out.append({"env": env, "claim": "Angle VQC is more variable at low budgets", "verdict": verdict,
+            verdict = verdict if parts else "untested"
+            out.append({"env": env, "claim": CLAIMS[1], "verdict": verdict,
                         "evidence": "angle vs D8, " + "; ".join(parts)})
         # 3. D8
         full = cell[(env, "d8", "full")]
@@ -239,7 +297,7 @@ def claims(rows: list[dict], bt: list[dict]) -> list[dict]:
         worst = max(drops, key=drops.get)
         small = drops[worst] <= allowed
         verdict = "holds" if every and small else ("partly" if every or small else "does not hold")
-        out.append({"env": env, "claim": "Classical D8 is insensitive to the budget", "verdict": verdict, "evidence":
+        out.append({"env": env, "claim": CLAIMS[2], "verdict": verdict, "evidence":
                     f"CI above {thr:g} at {'every budget' if every else 'not every budget'} (smallest: "
                     f"{_label(solved[(env, 'd8')]) if solved.get((env, 'd8')) is not None else 'none'}); largest drop from the full budget's "
                     f"{full['mean']:.1f}: {drops[worst]:.1f} at {_label(worst)} (allowed {allowed:.1f})"})
@@ -291,7 +349,7 @@ def tables(rows: list[dict]) -> tuple[list[dict], list[dict]]:
             t2.append({"env": env, "head": head, "n": len(rs), "selected_mean": sel.mean(), "selected_sd": sel.std(ddof=1) if len(rs) > 1 else 0.0,
                        "final_mean": fin.mean(), "final_sd": fin.std(ddof=1) if len(rs) > 1 else 0.0,
                        "drift": float((sel - fin).mean()), "ci_low": lo, "ci_high": hi, "p_vs_d8": p,
-                       "solved_share": float((sel >= THRESHOLDS[env]).mean())})
+                       "solved_share": float((sel >= threshold_of(env)).mean()) if threshold_of(env) is not None else float("nan")})
             minutes = np.array([r["train_seconds"] for r in rs]) / 60
             t3.append({"env": env, "head": head, "params": rs[0]["head_parameters"],
                        "reduction": rs[0]["reduction_vs_d512"], "train_min_median": float(np.median(minutes)),
@@ -315,7 +373,7 @@ def markdown_t2(t2: list[dict]) -> str:
     for r in t2:
         p = "—" if np.isnan(r["p_vs_d8"]) else f"{r['p_vs_d8']:.3f}"
         ci = "—" if np.isnan(r["ci_low"]) else f"[{r['ci_low']:.1f}, {r['ci_high']:.1f}]"
-        lines.append(f"| {ENV_LABELS[r['env']]} | {LABELS[r['head']]} | {r['n']} | {fmt(r['selected_mean'], r['selected_sd'])} | "
+        lines.append(f"| {ENV_LABELS.get(r['env'], r['env'])} | {LABELS[r['head']]} | {r['n']} | {fmt(r['selected_mean'], r['selected_sd'])} | "
                      f"{fmt(r['final_mean'], r['final_sd'])} | {r['drift']:.1f} | {ci} | {p} |")
     return "\n".join(lines)
 
@@ -326,7 +384,7 @@ def markdown_t3(t3: list[dict]) -> str:
     for r in t3:
         red = "—" if r["head"] == "d512" else f"{r['reduction']:.1f}"
         q = "—" if r["quantum_pct"] is None else f"{r['quantum_pct']:.1f}"
-        lines.append(f"| {ENV_LABELS[r['env']]} | {LABELS[r['head']]} | {r['params']} | {red} | {r['train_min_median']:.2f} | {q} |")
+        lines.append(f"| {ENV_LABELS.get(r['env'], r['env'])} | {LABELS[r['head']]} | {r['params']} | {red} | {r['train_min_median']:.2f} | {q} |")
     return "\n".join(lines)
 
 
@@ -358,7 +416,8 @@ def figures(rows: list[dict], t2: list[dict], bt: list[dict], out: Path) -> list
                                     color=line.get_color(), lw=0)
                 for r in pts:
                     ticks.setdefault(_label(r["budget"]), r["steps"])
-            ax.axhline(THRESHOLDS[env], ls="--", color="grey", lw=1, label=f"solved ({THRESHOLDS[env]:g})")
+            if threshold_of(env) is not None:
+                ax.axhline(threshold_of(env), ls="--", color="grey", lw=1, label=f"solved ({threshold_of(env):g})")
             ax.set_xscale("log")
             ax.set_xticks(list(ticks.values()))
             ax.set_xticklabels(list(ticks))
@@ -379,7 +438,8 @@ def figures(rows: list[dict], t2: list[dict], bt: list[dict], out: Path) -> list
             for r in [x for x in t2 if x["env"] == env]:
                 ax.errorbar(red[(env, r["head"])], r["selected_mean"], yerr=r["selected_sd"], marker="o", capsize=3,
                             label=LABELS[r["head"]])
-            ax.axhline(THRESHOLDS[env], ls="--", color="grey", lw=1)
+            if threshold_of(env) is not None:
+                ax.axhline(threshold_of(env), ls="--", color="grey", lw=1)
             ax.set_title(ENV_LABELS.get(env, env))
             ax.set_xlabel("trainable head parameter reduction vs D512 (%)")
             ax.set_ylabel("selected return")
@@ -458,7 +518,7 @@ def is_finetune_result(r: dict) -> bool:
 def collect_finetune(root: Path) -> list[dict]:
     rows = []
     for f in sorted(root.rglob("result.json")):
-        r = json.loads(f.read_text())
+        r = _read_result(f)
         if not is_finetune_result(r):
             continue
         parts = {p[:5]: p for p in f.parts if p.startswith(("teach", "start"))}
@@ -469,7 +529,7 @@ def collect_finetune(root: Path) -> list[dict]:
 
 
 def _start_label(s: str) -> str:
-    return "random head" if s == "random" else f"KD {int(s) // 1000}k student" if s.isdigit() else s
+    return "random head" if s == "random" else f"KD {_label(int(s))} student" if s.isdigit() else s
 
 
 def _order(s: str) -> float:
@@ -556,7 +616,9 @@ def finetune_figure(rows: list[dict], path: Path) -> None:
                 line = ax.plot(xs, means, marker=".", label=_start_label(start))[0]
                 if not any(np.isnan(lows)):
                     ax.fill_between(xs, lows, highs, alpha=0.2, color=line.get_color(), lw=0)
-            ax.axhline(thresholds[env], ls="--", color="grey", lw=1, label=f"solved ({thresholds[env]:g})")
+            thr = next((r["threshold"] for r in rows if r["env"] == env and r.get("threshold") is not None), None)
+            if thr is not None:
+                ax.axhline(thr, ls="--", color="grey", lw=1, label=f"solved ({thr:g})")
             ax.set_title(f"{env_labels.get(env, env)}: {labels[head]}")
             ax.set_xlabel("PPO env steps")
             ax.set_ylabel("greedy return (mean, 95 % CI)")

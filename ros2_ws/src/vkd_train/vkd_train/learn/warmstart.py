@@ -60,6 +60,19 @@ def load_config(path: str | Path) -> dict:
     cfg.setdefault("replicas", [0])
     cfg.setdefault("teachers", "models/teachers/{env}_seed{teacher_seed}.pt")
     cfg["finetune"] = dict(cfg.get("finetune") or {})
+    from vkd_train.learn.finetune import DEFAULTS
+
+    for key, value in cfg["finetune"].items():  # refused here, not in every run
+        if key not in DEFAULTS:
+            raise VkdError(f"{path}: finetune.{key} is not a vkd finetune setting", f"use one of {', '.join(DEFAULTS)}")
+        want = type(DEFAULTS[key])
+        ok = isinstance(value, bool) if want is bool else (isinstance(value, (int, float)) and not isinstance(value, bool)
+                                                           and (want is float or isinstance(value, int)))
+        if not ok or (want is not bool and value < (0 if key in ("ent_coef", "critic_warmup") else 1e-12)) \
+                or (key == "minibatch" and value < 2):
+            raise VkdError(f"{path}: finetune.{key}={value!r} is not a valid {want.__name__}"
+                           + (" (write floats like 3.0e-4: YAML reads 3e-4 as a string)" if isinstance(value, str) else ""),
+                           "fix the value (see `vkd finetune --help`)")
     return cfg
 
 

@@ -16,14 +16,20 @@ from vkd_train.learn import report as rp
 ROOT = Path(__file__).resolve().parents[1]
 VKD = [sys.executable, "-m", "vkd_train.cli"]
 #: every committed results folder with its raw results: (folder, the files regenerated from raw/)
-COMMITTED = [(ROOT / "docs/results", ("table2.md", "table3.md", "table2.csv", "table3.csv", "budget.md", "budget.csv"))]
-if (ROOT / "docs/results/budget/raw").is_dir():
-    COMMITTED.append((ROOT / "docs/results/budget", ("table2.md", "table2.csv", "budget.md", "budget.csv")))
+TABLES = ("table2.md", "table3.md", "table2.csv", "table3.csv")
+COMMITTED = [(ROOT / "docs/results", TABLES + ("budget.md", "budget.csv")),
+             (ROOT / "docs/results/budget", TABLES + ("budget.md", "budget.csv")),
+             (ROOT / "docs/results/budget/ablation_amplitude", TABLES),
+             (ROOT / "docs/results/finetune", ("finetune.md", "finetune.csv"))]
 
 
 @pytest.mark.parametrize("folder,files", COMMITTED, ids=[str(f.relative_to(ROOT)) for f, _ in COMMITTED])
 def test_the_committed_tables_regenerate_from_the_committed_raw_results(folder, files, tmp_path):
-    rp.report(folder / "raw", tmp_path)
+    assert (folder / "raw").is_dir(), f"{folder / 'raw'} is not committed"
+    if rp.collect(folder / "raw"):
+        rp.report(folder / "raw", tmp_path)
+    else:
+        rp.finetune_report(folder / "raw", tmp_path)
     for name in files:
         assert (folder / name).is_file(), f"{folder / name} is not committed"
         assert (tmp_path / name).read_text() == (folder / name).read_text(), \

@@ -129,12 +129,17 @@ def run_one(run: Run, cfg: dict) -> dict:
     return {"run": run.__dict__, "status": "done", "selected": r["selected"], "seconds": time.perf_counter() - start}
 
 
-def _attempt(run: Run, cfg: dict) -> dict:
+def attempt(one, run, cfg: dict) -> dict:
+    """``one(run, cfg)``, its exception reported as a failed status (retried once by :func:`execute`)."""
     try:
-        return run_one(run, cfg)
+        return one(run, cfg)
     except Exception as error:  # noqa: BLE001 - reported per run, retried once
         return {"run": run.__dict__, "status": "failed", "error": f"{type(error).__name__}: {error}",
                 "traceback": traceback.format_exc()}
+
+
+def _attempt(run: Run, cfg: dict) -> dict:
+    return attempt(run_one, run, cfg)
 
 
 def execute(runs: list, cfg: dict, executor: str, jobs: int, ray_address: str | None = None, worker=None):
@@ -185,8 +190,6 @@ def execute(runs: list, cfg: dict, executor: str, jobs: int, ray_address: str | 
 
 
 def run(args: argparse.Namespace) -> int:
-    from tqdm import tqdm
-
     cfg = load_config(args.config)
     if getattr(args, "envs", None):
         cfg["envs"] = [e for e in cfg["envs"] if e in args.envs]
@@ -200,25 +203,35 @@ def run(args: argparse.Namespace) -> int:
     ensure_bags(cfg)  # first: a refused bag leaves the results folder as it was
     root.mkdir(parents=True, exist_ok=True)
     (root / "sweep.yaml").write_text(yaml.safe_dump(cfg, sort_keys=False))
+    code, wall = drive(todo, cfg, args, root, "sweep", _attempt)
+    if code == 0:
+        print(f"[sweep] all {len(runs)} runs have results in {root} ({wall / 60:.1f} min this time); "
+              f"tables: vkd report {root} --out DIR")
+    return code
+
+
+def drive(todo: list, cfg: dict, args: argparse.Namespace, root: Path, name: str, worker) -> tuple[int, float]:
+    """Run ``todo`` through :func:`execute` with a progress bar; append the wall time to
+    ``<root>/<name>_log.jsonl``, list the failures in ``<root>/failures.json``; (exit code, wall s)."""
+    from tqdm import tqdm
+
     failures = []
     start = time.perf_counter()
-    with tqdm(total=len(todo), desc="sweep", unit="run") as bar:
-        for status in execute(todo, cfg, args.executor, args.jobs, args.ray_address):
+    with tqdm(total=len(todo), desc=name, unit="run") as bar:
+        for status in execute(todo, cfg, args.executor, args.jobs, args.ray_address, worker=worker):
             if status["status"] == "failed":
                 failures.append(status)
-                tqdm.write(f"[sweep] FAILED {status['run']}: {status['error']}")
+                tqdm.write(f"[{name}] FAILED {status['run']}: {status['error']}")
             else:
-                bar.set_postfix(last=f"{status['run']['head']}={status.get('selected', 0):.1f}")
+                last = "/".join(str(status["run"][k]) for k in ("head", "start") if k in status["run"])
+                bar.set_postfix(last=f"{last}={status.get('selected', 0):.1f}")
             bar.update(1)
     wall = time.perf_counter() - start
-    log = root / "sweep_log.jsonl"
-    with open(log, "a") as f:
+    with open(root / f"{name}_log.jsonl", "a") as f:
         f.write(json.dumps({"finished": time.time(), "ran": len(todo), "failed": len(failures), "wall_s": wall,
                             "executor": args.executor, "jobs": args.jobs}) + "\n")
     (root / "failures.json").write_text(json.dumps(failures, indent=2))
     if failures:
-        print(f"[sweep] {len(failures)} runs failed after a retry; see {root / 'failures.json'}", file=sys.stderr)
-        return 1
-    print(f"[sweep] all {len(runs)} runs have results in {root} ({wall / 60:.1f} min this time); "
-          f"tables: vkd report {root} --out DIR")
-    return 0
+        print(f"[{name}] {len(failures)} runs failed after a retry; see {root / 'failures.json'}", file=sys.stderr)
+        return 1, wall
+    return 0, wall

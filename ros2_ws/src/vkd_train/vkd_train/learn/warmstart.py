@@ -15,8 +15,6 @@ threshold (:func:`vkd_train.learn.report.finetune_report`).
 from __future__ import annotations
 
 import argparse
-import json
-import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -110,18 +108,10 @@ def run_one(run: Run, cfg: dict) -> dict:
 
 
 def _attempt(run: Run, cfg: dict) -> dict:
-    import traceback
-
-    try:
-        return run_one(run, cfg)
-    except Exception as error:  # noqa: BLE001 - reported per run, retried once
-        return {"run": run.__dict__, "status": "failed", "error": f"{type(error).__name__}: {error}",
-                "traceback": traceback.format_exc()}
+    return sweep.attempt(run_one, run, cfg)
 
 
 def run(args: argparse.Namespace) -> int:
-    from tqdm import tqdm
-
     cfg = load_config(args.config)
     root = sweep._root(cfg)
     runs = grid(cfg)
@@ -132,23 +122,8 @@ def run(args: argparse.Namespace) -> int:
           f"({args.executor}, {args.jobs} jobs)", flush=True)
     root.mkdir(parents=True, exist_ok=True)
     (root / "warmstart.yaml").write_text(yaml.safe_dump(cfg, sort_keys=False))
-    failures, start = [], time.perf_counter()
-    with tqdm(total=len(todo), desc="warmstart", unit="run") as bar:
-        for status in sweep.execute(todo, cfg, args.executor, args.jobs, args.ray_address, worker=_attempt):
-            if status["status"] == "failed":
-                failures.append(status)
-                tqdm.write(f"[warmstart] FAILED {status['run']}: {status['error']}")
-            else:
-                bar.set_postfix(last=f"{status['run']['head']}/{status['run']['start']}={status.get('selected', 0):.1f}")
-            bar.update(1)
-    wall = time.perf_counter() - start
-    with open(root / "warmstart_log.jsonl", "a") as f:
-        f.write(json.dumps({"finished": time.time(), "ran": len(todo), "failed": len(failures), "wall_s": wall,
-                            "jobs": args.jobs}) + "\n")
-    (root / "failures.json").write_text(json.dumps(failures, indent=2))
-    if failures:
-        print(f"[warmstart] {len(failures)} runs failed after a retry; see {root / 'failures.json'}", file=sys.stderr)
-        return 1
-    print(f"[warmstart] all {len(runs)} runs have results in {root} ({wall / 60:.1f} min this time); "
-          f"curves: vkd report {root} --out DIR")
-    return 0
+    code, wall = sweep.drive(todo, cfg, args, root, "warmstart", _attempt)
+    if code == 0:
+        print(f"[warmstart] all {len(runs)} runs have results in {root} ({wall / 60:.1f} min this time); "
+              f"curves: vkd report {root} --out DIR")
+    return code

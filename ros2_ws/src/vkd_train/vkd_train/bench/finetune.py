@@ -2,8 +2,8 @@
 encoder runs once per rollout sample) against a features-extractor route that encodes each
 minibatch's frames again in every PPO epoch, side by side in one run with the same seed and config.
 
-Both routes take the same actions and give the same curve up to float rounding of the batched
-convolutions; only the time differs. The evaluation episodes of the curve are left out (one point
+Both routes compute the same features (re-encoding the same frames); they differ only by the float
+rounding of differently batched convolutions (not checked here) and in time. The evaluation episodes of the curve are left out (one point
 at the start and at the end), so the rate is rollout + update."""
 from __future__ import annotations
 

@@ -11,7 +11,8 @@ the direction is all it has. For the recorded features of each bag this prints:
   (sum phi_i^2)^2 / sum phi_i^4, averaged over steps;
 * ``probe_direction`` / ``probe_features``: how well the teacher's action is told from the direction
   alone against the standardised features: nearest-centroid accuracy on held-out steps (every 5th step
-  held out; centroids of the others), a cheap linear read of what an embedding can use.
+  with a non-zero phi held out, the same steps for both; centroids of the others), a cheap linear read
+  of what an embedding can use. There is no randomness (``--seed`` is accepted like every command's).
 """
 from __future__ import annotations
 
@@ -55,7 +56,7 @@ def statistics(features: np.ndarray, actions: np.ndarray) -> dict:
             "top8": float(share[:, :8].sum(1).mean()), "top32": float(share[:, :32].sum(1).mean()),
             "participation": float((norm2[live] ** 2 / (sq[live] ** 2).sum(1)).mean()),
             "probe_direction": _probe(direction, np.asarray(actions)[live], cosine=True),
-            "probe_features": _probe(std, np.asarray(actions), cosine=False)}
+            "probe_features": _probe(std[live], np.asarray(actions)[live], cosine=False)}  # the same steps
 
 
 def run(args: argparse.Namespace) -> int:

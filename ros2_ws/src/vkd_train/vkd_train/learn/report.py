@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import functools
 import json
 from collections import defaultdict
 from pathlib import Path
@@ -35,7 +36,6 @@ HEAD_ORDER = ["d512", "d16", "d8", "angle", "amplitude"]
 LABELS = {"d512": "Classical (D512)", "d16": "Classical (D16)", "d8": "Classical (D8)",
           "angle": "Angle VQC (8Q)", "amplitude": "Amplitude VQC (9Q)"}
 ENV_LABELS = {"cartpole": "CartPole Pixels", "acrobot": "Acrobot Pixels"}
-THRESHOLDS = {"cartpole": 475.0, "acrobot": -100.0}
 #: claims(): a full-budget mean this share of |threshold| below the threshold still counts as viable
 VIABLE = 0.2
 #: cluster_ci(): fewer teachers than this give no CI (and no 'above threshold')
@@ -98,11 +98,11 @@ def fmt(mean: float, sd: float, digits: int = 1) -> str:
     return f"{mean:.{digits}f} ± {sd:.{digits}f}"
 
 
+@functools.lru_cache(maxsize=None)
 def threshold_of(env: str) -> float | None:
-    """The solved threshold of an env: the builtins' (475, -100), else its gymnasium ``reward_threshold``
-    (None when it has none or cannot be made here: no threshold line, no 'above threshold')."""
-    if env in THRESHOLDS:
-        return THRESHOLDS[env]
+    """The solved threshold of an env, :func:`vkd_env.envs.spec`'s: the builtins' (475, -100), else its
+    gymnasium ``reward_threshold`` (None when it has none or cannot be made here: no threshold line, no
+    'above threshold'). Cached: a gymnasium id is made once per report, not once per row."""
     try:
         from vkd_env.envs import spec
 
@@ -114,6 +114,12 @@ def threshold_of(env: str) -> float | None:
 def _above(value: float, env: str) -> bool:
     thr = threshold_of(env)
     return thr is not None and not np.isnan(value) and value >= thr
+
+
+def _solved_share(values: np.ndarray, env: str) -> float:
+    """The share of runs at or above the env's threshold (nan without one)."""
+    thr = threshold_of(env)
+    return float((values >= thr).mean()) if thr is not None else float("nan")
 
 
 def _envs(rows: list[dict]) -> list[str]:
@@ -161,7 +167,7 @@ def budget_table(rows: list[dict]) -> list[dict]:
                             "teachers": len(groups), "mean": float(vals.mean()),
                             "sd": float(vals.std(ddof=1)) if len(rs) > 1 else 0.0, "ci_low": lo, "ci_high": hi,
                             "above_threshold": _above(lo, env),
-                            "solved_share": float((vals >= threshold_of(env)).mean()) if threshold_of(env) is not None else float("nan")})
+                            "solved_share": _solved_share(vals, env)})
     return out
 
 
@@ -349,7 +355,7 @@ def tables(rows: list[dict]) -> tuple[list[dict], list[dict]]:
             t2.append({"env": env, "head": head, "n": len(rs), "selected_mean": sel.mean(), "selected_sd": sel.std(ddof=1) if len(rs) > 1 else 0.0,
                        "final_mean": fin.mean(), "final_sd": fin.std(ddof=1) if len(rs) > 1 else 0.0,
                        "drift": float((sel - fin).mean()), "ci_low": lo, "ci_high": hi, "p_vs_d8": p,
-                       "solved_share": float((sel >= threshold_of(env)).mean()) if threshold_of(env) is not None else float("nan")})
+                       "solved_share": _solved_share(sel, env)})
             minutes = np.array([r["train_seconds"] for r in rs]) / 60
             t3.append({"env": env, "head": head, "params": rs[0]["head_parameters"],
                        "reduction": rs[0]["reduction_vs_d512"], "train_min_median": float(np.median(minutes)),
@@ -588,7 +594,7 @@ def finetune_report(root: Path, out: Path) -> dict:
 
 
 def finetune_figure(rows: list[dict], path: Path) -> None:
-    env_labels, labels, thresholds, envs = ENV_LABELS, LABELS, THRESHOLDS, _envs(rows)
+    env_labels, labels, envs = ENV_LABELS, LABELS, _envs(rows)
     import matplotlib
 
     matplotlib.use("Agg")

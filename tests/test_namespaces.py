@@ -176,7 +176,10 @@ def test_one_topic_remapped_on_both_nodes_still_drives_the_loop(procs):
             wait_for(stepped, 120, what="the remapped loop to step")
         except AssertionError as error:
             raise AssertionError(f"{error}; steps seen {steps[-3:]}\n{procs.log(env)[-1500:]}\n{procs.log(head)[-1500:]}")
-        assert node.count_publishers("/rm/cmd/act") == 1 and node.count_publishers("/rm/vkd/action") == 0
+        # the probe's own graph discovery of head_node can lag behind the loop under load (a CI run saw 0 here
+        # after the env had stepped): wait for it, then check nothing publishes on the unremapped name
+        wait_for(lambda: node.count_publishers("/rm/cmd/act") == 1, 30, what="the probe to see head_node on /rm/cmd/act")
+        assert node.count_publishers("/rm/vkd/action") == 0
     finally:
         executor.shutdown()
         node.destroy_node()

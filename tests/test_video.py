@@ -20,6 +20,7 @@ import numpy as np
 import pytest
 import yaml
 
+from vkd_env.envs import action_names
 from vkd_env.errors import VkdError as VkdErrorType
 from vkd_train.bags import dataset
 from vkd_train.bags import schema as bf
@@ -115,7 +116,7 @@ def _line(text: str, width: int, color) -> np.ndarray:
 def test_the_caption_says_the_step_and_action_it_is_given():
     full = np.full((400, 600, 3), 255, np.uint8)
     frame = video.compose_frame(full, np.zeros((4, 84, 84), np.uint8), 17, 1, [0.25, 0.75], episode=2, seed=9,
-                                ret=17.0, action_names=video.ACTION_NAMES["cartpole"])
+                                ret=17.0, action_names=action_names("cartpole"))
     regions = video.layout(400, 600)
     assert np.array_equal(crop(frame, regions["step"]), _line("episode 2   step 17   (seed 9)", 1000, video.INK))
     assert np.array_equal(crop(frame, regions["action"]), _line("action 1: push right", 1000, video.CHOSEN))
@@ -140,7 +141,7 @@ def _expected_policy_frames(policy_path: Path, env: str, episodes: int, seed: in
             fulls.append(full)
             kept.append(s)
             frames.append(video.compose_frame(full, obs, s["t"], s["action"], s["logits"], episode=episode,
-                                              seed=seed + episode, ret=ret, action_names=video.ACTION_NAMES[env],
+                                              seed=seed + episode, ret=ret, action_names=action_names(env),
                                               note=f"left: the env's {full.shape[1]}x{full.shape[0]} render"))
             obs, reward, *_ = pixel_env.step(s["action"])
             ret += reward
@@ -221,7 +222,7 @@ def _expected_bag_frames(bag: Path, episode: int, frame_topic: bool):
     for row in rows:
         out.append(video.compose_frame(video.upscale(observations[row][-1], 5), observations[row],
                                        int(arrays.transitions[row, 4]), int(arrays.actions[row]), arrays.logits[row],
-                                       episode=episode, ret=ret, action_names=video.ACTION_NAMES["acrobot"],
+                                       episode=episode, ret=ret, action_names=action_names("acrobot"),
                                        note=source + "; teacher's action"))
         ret += float(arrays.transitions[row, 0])
     return rows, observations, out

@@ -41,7 +41,13 @@ os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
 STACK = DEFAULT.stack
 ENV_IDS = {"cartpole": "vkd/CartPolePixels-v0", "acrobot": "vkd/AcrobotPixels-v0"}
 THRESHOLDS = {"cartpole": 475.0, "acrobot": -100.0}
+BUILTINS = tuple(ENV_IDS)  # the builtin tasks' vkd names (fast renderers, shipped models), in the paper's order
+_LABELS = {"cartpole": "CartPole Pixels", "acrobot": "Acrobot Pixels"}  # label(): the paper's names
+# action_names(): what CartPole-v1's and Acrobot-v1's actions do (gymnasium's docs of the two classes)
+_ACTION_NAMES = {"cartpole": ("push left", "push right"), "acrobot": ("torque -1", "torque 0", "torque +1")}
 MAX_STEPS = 500
+#: render_fps() of an env whose metadata has no usable ``render_fps``; also control_rate_hz()'s last resort
+DEFAULT_FPS = 30.0
 GENERIC_ID = "vkd/Pixels-v0"  # any gymnasium id with rgb_array render and Discrete actions: GymPixelEnv
 
 
@@ -232,7 +238,7 @@ class GymPixelEnv(gym.Env):
         flat = isinstance(inner, spaces.Box) and len(inner.shape) == 1
         self.state_space = spaces.Box(inner.low.astype(np.float32), inner.high.astype(np.float32),
                                       dtype=np.float32) if flat else None
-        self.metadata = {**type(self).metadata, "render_fps": self.base.metadata.get("render_fps", 30)}
+        self.metadata = {**type(self).metadata, "render_fps": render_fps(self)}
         self.max_episode_steps = self.base.spec.max_episode_steps if self.base.spec is not None else None
         self.reward_threshold = _threshold(wrapped_spec.reward_threshold)
         self.stack = FrameStack(self.contract)
@@ -316,16 +322,22 @@ def spec(env, **env_kwargs) -> TaskSpec:
             _BUILTIN_ACTIONS[name] = int(base_class(name)().action_space.n)
         return TaskSpec(ENV_IDS[name], _BUILTIN_ACTIONS[name], THRESHOLDS[name])
     wrapped_spec = _gym_spec(env)
-    if "render_mode" in env_kwargs:
-        raise VkdError("spec(): env_kwargs may not set render_mode", "drop render_mode")
-    try:
-        base = gym.make(env, **env_kwargs)  # no render: the action space is all that is asked
-    except gym.error.DependencyNotInstalled as e:
-        raise VkdError(f"{env} needs a package that is not installed ({e})", _missing_fix(env)) from e
+    base = _make_plain(env, "spec", env_kwargs)
     try:
         return TaskSpec(env, _check_actions(env, base.action_space), _threshold(wrapped_spec.reward_threshold))
     finally:
         base.close()
+
+
+def _make_plain(env_id: str, caller: str, env_kwargs: dict) -> gym.Env:
+    """``gymnasium.make(env_id, **env_kwargs)`` without rendering, to ask the task a question (its action space,
+    its time step); a missing dependency is a VkdError. ``env_id`` has passed :func:`_gym_spec`."""
+    if "render_mode" in env_kwargs:
+        raise VkdError(f"{caller}(): env_kwargs may not set render_mode", "drop render_mode")
+    try:
+        return gym.make(env_id, **env_kwargs)  # no render: the action space is all that is asked
+    except gym.error.DependencyNotInstalled as e:
+        raise VkdError(f"{env_id} needs a package that is not installed ({e})", _missing_fix(env_id)) from e
 
 
 def frame_tag(env: str) -> str:
@@ -338,6 +350,115 @@ def frame_tag(env: str) -> str:
 def n_actions(env, **env_kwargs) -> int:
     """The number of actions of a task (see :func:`spec`)."""
     return spec(env, **env_kwargs).n_actions
+
+
+def _name(env) -> str | None:
+    """The builtin's vkd name of a vkd name, vkd id or an env made from them (a :class:`PixelEnv`), else None."""
+    if isinstance(env, gym.Env):
+        u = env.unwrapped
+        return u.env_name if isinstance(u, PixelEnv) else None
+    return _builtin(env) if isinstance(env, str) else None
+
+
+def label(env) -> str:
+    """How reports and figures name a task: a builtin's label (``"CartPole Pixels"``), else the id as given
+    (``"LunarLander-v3"``). Nothing is made or imported, so results of a task not installed here are labelled too."""
+    name = _builtin(env) if isinstance(env, str) else None
+    return _LABELS[name] if name is not None else str(env)
+
+
+class _Task(NamedTuple):
+    n_actions: int
+    base: gym.Env  # the task's own unwrapped gymnasium env (CartPoleEnv, LunarLander, ...)
+    made: gym.Env | None  # made here for the question, to be closed; None for an env the caller passed
+
+
+def _task(env, caller: str, env_kwargs: dict) -> _Task:
+    """The task's own gymnasium env behind a vkd name, vkd id, gymnasium id or an env made by :func:`make`
+    (refused as :func:`spec` refuses: unknown, no ``rgb_array`` render, not ``Discrete``): a builtin's v1 class,
+    a :class:`GymPixelEnv`'s wrapped env, made without rendering when a name or id is given."""
+    if isinstance(env, gym.Env):
+        u = env.unwrapped
+        if isinstance(u, PixelEnv):
+            return _Task(int(u.base.action_space.n), u.base, None)
+        if isinstance(u, GymPixelEnv):  # also from its own __init__, once n_actions is known
+            return _Task(u.n_actions, u.base.unwrapped, None)
+        return _Task(spec(env).n_actions, u, None)
+    name = _builtin(env) if isinstance(env, str) else None
+    if name is not None:
+        base = base_class(name)()
+        return _Task(int(base.action_space.n), base, base)
+    _gym_spec(env)
+    made = _make_plain(env, caller, env_kwargs)
+    try:
+        return _Task(_check_actions(env, made.action_space), made.unwrapped, made)
+    except VkdError:
+        made.close()
+        raise
+
+
+def _positive(value) -> float | None:
+    """``value`` as a float if it is a finite number above 0, else None (a missing or odd attribute)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        return None
+    value = float(value)
+    return value if np.isfinite(value) and value > 0 else None
+
+
+def action_names(env, **env_kwargs) -> tuple[str, ...]:
+    """What each action does, for captions (``vkd video``): a builtin's (``("push left", "push right")``); for any
+    other task the names its env gives itself through ``get_action_meanings()`` (the convention of ALE's Atari
+    envs: ``"NOOP"``, ``"FIRE"``, ...) when they are one per action; else ``"action 0"``, ``"action 1"``, ... (most
+    gymnasium envs, LunarLander-v3 among them, name their actions only in their docs)."""
+    name = _name(env)
+    if name is not None:
+        return _ACTION_NAMES[name]
+    task = _task(env, "action_names", env_kwargs)
+    try:
+        n = task.n_actions
+        meanings = getattr(task.base, "get_action_meanings", None)
+        try:
+            names = tuple(str(x) for x in meanings()) if callable(meanings) else None
+        except Exception:  # noqa: BLE001 - an env's own helper that fails: the generic names will do
+            names = None
+        return names if names is not None and len(names) == n else tuple(f"action {k}" for k in range(n))
+    finally:
+        if task.made is not None:
+            task.made.close()
+
+
+def render_fps(env, **env_kwargs) -> float:
+    """The rate the task's own renders are meant to be shown at (its ``metadata["render_fps"]``: CartPole 50,
+    Acrobot 15, LunarLander 50), the default fps of a video of it; :data:`DEFAULT_FPS` (30) if it has none."""
+    name = _name(env)
+    if name is not None:  # the class attribute: nothing to make
+        return _positive(base_class(name).metadata.get("render_fps")) or DEFAULT_FPS
+    task = _task(env, "render_fps", env_kwargs)
+    try:
+        return _positive(task.base.metadata.get("render_fps")) or DEFAULT_FPS
+    finally:
+        if task.made is not None:
+            task.made.close()
+
+
+def control_rate_hz(env, **env_kwargs) -> float:
+    """Actions per second the task's dynamics take (what a controller must sustain on a real one): 1 / its
+    unwrapped env's time step, ``dt`` (Acrobot-v1 0.2 s: 5 Hz; MuJoCo envs: frame_skip x timestep) or else
+    ``tau`` (CartPole-v1 0.02 s: 50 Hz); an env with neither steps at its ``metadata["render_fps"]``
+    (LunarLander-v3: 50, the rate its physics steps at); with none of them :data:`DEFAULT_FPS` (30 Hz)."""
+    task = _task(env, "control_rate_hz", env_kwargs)
+    try:
+        for attribute in ("dt", "tau"):
+            try:
+                step = _positive(getattr(task.base, attribute, None))
+            except Exception:  # noqa: BLE001 - a property that cannot answer before reset: try the next
+                step = None
+            if step is not None:
+                return 1.0 / step
+        return _positive(task.base.metadata.get("render_fps")) or DEFAULT_FPS
+    finally:
+        if task.made is not None:
+            task.made.close()
 
 
 def register() -> None:

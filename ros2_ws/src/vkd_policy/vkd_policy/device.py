@@ -44,7 +44,6 @@ OPTIMIZATION_LEVEL = 1  # levels 2 and 3 of qiskit 2.3.0 change these circuits (
 QUBITS = {"angle": 8, "amplitude": 9}
 EMBEDDING_BARRIER = "vkd:embedding"  # marks the end of the amplitude head's state preparation in the circuit
 ONE_QUBIT_GATES = {"angle": 5, "amplitude": 4}  # the logical circuit's 1-qubit gates per wire (angle: its embedding RY)
-CONTROL_RATES_HZ = {"cartpole": 50.0, "acrobot": 5.0}
 _MISSING = ("device models need qiskit, qiskit-aer, qiskit-ibm-runtime and pennylane-qiskit",
             "pip install -r requirements.txt (they are pinned there)")
 
@@ -768,15 +767,19 @@ def _rep_delay(backend) -> float | None:
 
 
 def resources(kind: str, device: str = DEFAULT_DEVICE, shots: int = 1024, seed: int = 0,
-              optimization_level: int = OPTIMIZATION_LEVEL) -> dict:
+              optimization_level: int = OPTIMIZATION_LEVEL, envs=None) -> dict:
     """The head's circuit on the device model, as hardware would run it: the transpiled circuit's depth, 2-qubit
     gates and SWAPs (the amplitude head's state preparation counted, and also shown on its own), its duration
     from the calibration (the longest path through the gate durations, measurement included), and the wall time
-    per action at ``shots`` shots with the backend's repetition delay between shots, against the environments'
-    control rates. A generic sample (:func:`random_inputs` with ``seed``) is transpiled with
-    ``seed_transpiler=seed``."""
+    per action at ``shots`` shots with the backend's repetition delay between shots, against the control rate
+    (:func:`vkd_env.envs.control_rate_hz`) of each env in ``envs`` (vkd names or gymnasium ids; default the
+    builtins, :data:`vkd_env.envs.BUILTINS`). A generic sample (:func:`random_inputs` with ``seed``) is transpiled
+    with ``seed_transpiler=seed``."""
     if isinstance(shots, bool) or not isinstance(shots, int) or shots < 1:
         raise VkdError(f"shots must be a positive integer, got {shots!r}", "pass --shots N with N >= 1")
+    from vkd_env.envs import BUILTINS, control_rate_hz
+
+    rates = {env: control_rate_hz(env) for env in (BUILTINS if envs is None else envs)}  # an unknown env: refused first
     backend = load_backend(device)
     check_fits(backend, kind)
     x, w = random_inputs(kind, seed)
@@ -810,7 +813,7 @@ def resources(kind: str, device: str = DEFAULT_DEVICE, shots: int = 1024, seed: 
         "duration_s": duration, "rep_delay_s": rep_delay, "shots": shots,
         "per_shot_s": per_shot, "per_action_s": per_action, "actions_per_s": rate,
         "control": {env: {"hz": hz, "sustained": rate >= hz, "max_shots": int((1.0 / hz) // per_shot)}
-                    for env, hz in CONTROL_RATES_HZ.items()},
+                    for env, hz in rates.items()},
     }
     if kind == "amplitude":
         before = _before_barrier(tc)

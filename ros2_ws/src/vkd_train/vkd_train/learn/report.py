@@ -30,12 +30,12 @@ from pathlib import Path
 
 import numpy as np
 
+from vkd_env.envs import BUILTINS, label as env_label
 from vkd_env.errors import VkdError
 
 HEAD_ORDER = ["d512", "d16", "d8", "angle", "amplitude"]
 LABELS = {"d512": "Classical (D512)", "d16": "Classical (D16)", "d8": "Classical (D8)",
           "angle": "Angle VQC (8Q)", "amplitude": "Amplitude VQC (9Q)"}
-ENV_LABELS = {"cartpole": "CartPole Pixels", "acrobot": "Acrobot Pixels"}
 #: claims(): a full-budget mean this share of |threshold| below the threshold still counts as viable
 VIABLE = 0.2
 #: cluster_ci(): fewer teachers than this give no CI (and no 'above threshold')
@@ -125,7 +125,7 @@ def _solved_share(values: np.ndarray, env: str) -> float:
 def _envs(rows: list[dict]) -> list[str]:
     """The envs present, in the paper's order first."""
     found = {r["env"] for r in rows}
-    return [e for e in ENV_LABELS if e in found] + sorted(found - set(ENV_LABELS))
+    return [e for e in BUILTINS if e in found] + sorted(found - set(BUILTINS))
 
 
 def cluster_ci(groups: dict, n: int = 10_000, seed: int = 0) -> tuple[float, float]:
@@ -315,7 +315,7 @@ def markdown_budget(bt: list[dict]) -> str:
              "|---|---|---|---|---|---|---|---|"]
     for r in bt:
         ci = "—" if np.isnan(r["ci_low"]) else f"[{r['ci_low']:.1f}, {r['ci_high']:.1f}]"
-        lines.append(f"| {ENV_LABELS.get(r['env'], r['env'])} | {LABELS[r['head']]} | {_label(r['budget'])} | {r['steps']:.0f} | "
+        lines.append(f"| {env_label(r['env'])} | {LABELS[r['head']]} | {_label(r['budget'])} | {r['steps']:.0f} | "
                      f"{r['n']} | {fmt(r['mean'], r['sd'])} | {ci} | {'yes' if r['above_threshold'] else 'no'} |")
     return "\n".join(lines)
 
@@ -324,14 +324,14 @@ def markdown_smallest(bt: list[dict]) -> str:
     solved = smallest_solved(bt)
     lines = ["| Environment | Variant | Smallest budget with CI above threshold |", "|---|---|---|"]
     for (env, head), b in solved.items():
-        lines.append(f"| {ENV_LABELS.get(env, env)} | {LABELS[head]} | {'none' if b is None else _label(b)} |")
+        lines.append(f"| {env_label(env)} | {LABELS[head]} | {'none' if b is None else _label(b)} |")
     return "\n".join(lines)
 
 
 def markdown_claims(cl: list[dict]) -> str:
     lines = ["| Environment | Claim (the paper) | Here | Numbers |", "|---|---|---|---|"]
     for c in cl:
-        lines.append(f"| {ENV_LABELS.get(c['env'], c['env'])} | {c['claim']} | **{c['verdict']}** | {c['evidence']} |")
+        lines.append(f"| {env_label(c['env'])} | {c['claim']} | **{c['verdict']}** | {c['evidence']} |")
     return "\n".join(lines)
 
 
@@ -379,7 +379,7 @@ def markdown_t2(t2: list[dict]) -> str:
     for r in t2:
         p = "—" if np.isnan(r["p_vs_d8"]) else f"{r['p_vs_d8']:.3f}"
         ci = "—" if np.isnan(r["ci_low"]) else f"[{r['ci_low']:.1f}, {r['ci_high']:.1f}]"
-        lines.append(f"| {ENV_LABELS.get(r['env'], r['env'])} | {LABELS[r['head']]} | {r['n']} | {fmt(r['selected_mean'], r['selected_sd'])} | "
+        lines.append(f"| {env_label(r['env'])} | {LABELS[r['head']]} | {r['n']} | {fmt(r['selected_mean'], r['selected_sd'])} | "
                      f"{fmt(r['final_mean'], r['final_sd'])} | {r['drift']:.1f} | {ci} | {p} |")
     return "\n".join(lines)
 
@@ -390,7 +390,7 @@ def markdown_t3(t3: list[dict]) -> str:
     for r in t3:
         red = "—" if r["head"] == "d512" else f"{r['reduction']:.1f}"
         q = "—" if r["quantum_pct"] is None else f"{r['quantum_pct']:.1f}"
-        lines.append(f"| {ENV_LABELS.get(r['env'], r['env'])} | {LABELS[r['head']]} | {r['params']} | {red} | {r['train_min_median']:.2f} | {q} |")
+        lines.append(f"| {env_label(r['env'])} | {LABELS[r['head']]} | {r['params']} | {red} | {r['train_min_median']:.2f} | {q} |")
     return "\n".join(lines)
 
 
@@ -428,7 +428,7 @@ def figures(rows: list[dict], t2: list[dict], bt: list[dict], out: Path) -> list
             ax.set_xticks(list(ticks.values()))
             ax.set_xticklabels(list(ticks))
             ax.minorticks_off()
-            ax.set_title(ENV_LABELS.get(env, env))
+            ax.set_title(env_label(env))
             ax.set_xlabel("KD budget (recorded steps, log scale; 'full': the whole bag)")
             ax.set_ylabel("return (mean, 95 % CI over teachers × replicas)")
             ax.legend(fontsize=8)
@@ -446,7 +446,7 @@ def figures(rows: list[dict], t2: list[dict], bt: list[dict], out: Path) -> list
                             label=LABELS[r["head"]])
             if threshold_of(env) is not None:
                 ax.axhline(threshold_of(env), ls="--", color="grey", lw=1)
-            ax.set_title(ENV_LABELS.get(env, env))
+            ax.set_title(env_label(env))
             ax.set_xlabel("trainable head parameter reduction vs D512 (%)")
             ax.set_ylabel("selected return")
             ax.legend(fontsize=8)
@@ -577,7 +577,7 @@ def finetune_report(root: Path, out: Path) -> dict:
     for t in table:
         steps = "—" if t["steps_to_threshold_median"] is None else \
             f"{t['steps_to_threshold_median']:.0f}, {t['steps_to_threshold_max']:.0f}"
-        lines.append(f"| {ENV_LABELS.get(t['env'], t['env'])} | {LABELS[t['head']]} | {_start_label(t['start'])} | {t['n']} | "
+        lines.append(f"| {env_label(t['env'])} | {LABELS[t['head']]} | {_start_label(t['start'])} | {t['n']} | "
                      f"{t['start_mean']:.1f} [{t['start_ci_low']:.1f}, {t['start_ci_high']:.1f}] | "
                      f"{t['final_mean']:.1f} [{t['final_ci_low']:.1f}, {t['final_ci_high']:.1f}] | {t['reached']}/{t['n']} | "
                      f"{steps} | {t['env_steps_per_s_median']:.0f} |")
@@ -594,7 +594,7 @@ def finetune_report(root: Path, out: Path) -> dict:
 
 
 def finetune_figure(rows: list[dict], path: Path) -> None:
-    env_labels, labels, envs = ENV_LABELS, LABELS, _envs(rows)
+    labels, envs = LABELS, _envs(rows)
     import matplotlib
 
     matplotlib.use("Agg")
@@ -625,7 +625,7 @@ def finetune_figure(rows: list[dict], path: Path) -> None:
             thr = next((r["threshold"] for r in rows if r["env"] == env and r.get("threshold") is not None), None)
             if thr is not None:
                 ax.axhline(thr, ls="--", color="grey", lw=1, label=f"solved ({thr:g})")
-            ax.set_title(f"{env_labels.get(env, env)}: {labels[head]}")
+            ax.set_title(f"{env_label(env)}: {labels[head]}")
             ax.set_xlabel("PPO env steps")
             ax.set_ylabel("greedy return (mean, 95 % CI)")
             ax.legend(fontsize=8)

@@ -8,10 +8,12 @@ frames, oldest first, upscaled x2 nearest-neighbour), and below a caption band: 
 the action (index and name), the logits (with softmax bars, the chosen action marked) and the return
 so far. One video frame per step, drawn before the step's action is applied.
 
-``vkd video`` steps the env exactly as :func:`vkd_train.learn.evaluation.trace` does (one
-:class:`vkd_env.envs.PixelEnv` with the fast renderer, episode k seeded ``seed + k``, the env's own
+``vkd video`` steps the env exactly as :func:`vkd_train.learn.evaluation.trace` does (a builtin: one
+:class:`vkd_env.envs.PixelEnv` with the fast renderer; any other gymnasium id: one
+:class:`vkd_env.envs.GymPixelEnv`, the env's own render; episode k seeded ``seed + k``, the env's own
 observation stack, ``policy.logits``): the same seed gives the same frames and actions, and the same
-actions as ``vkd evaluate``. The episodes are concatenated into one file.
+actions as ``vkd evaluate``. The episodes are concatenated into one file. Action names
+(:func:`vkd_env.envs.action_names`) and the default fps (:func:`vkd_env.envs.render_fps`) are the env's.
 
 Codecs: ``.mp4`` is written with fourcc ``mp4v`` (then ``avc1`` if this OpenCV lacks it, with a
 note), ``.avi`` with ``MJPG``. The file is written under a temporary name beside ``--out`` and renamed
@@ -29,7 +31,6 @@ import numpy as np
 
 from vkd_env.errors import VkdError
 
-ACTION_NAMES = {"cartpole": ("push left", "push right"), "acrobot": ("torque -1", "torque 0", "torque +1")}
 CODECS = {".mp4": ("mp4v", "avc1"), ".avi": ("MJPG",)}
 BAND_H = 112  # the caption band under the panels: four text lines of LINE_H
 LINE_H = 26
@@ -63,7 +64,7 @@ def layout(height: int, width: int) -> dict[str, tuple[int, int, int, int]]:
 
 
 def upscale(frame: np.ndarray, k: int) -> np.ndarray:
-    """A grey uint8 [H, W] frame enlarged k times, nearest-neighbour (every pixel a k x k block)."""
+    """A grey uint8 [H, W] (or RGB [H, W, 3]) frame enlarged k times, nearest-neighbour (every pixel a k x k block)."""
     return np.repeat(np.repeat(np.asarray(frame, dtype=np.uint8), k, axis=0), k, axis=1)
 
 
@@ -95,6 +96,13 @@ def input_cells(side: int, frame_shape: tuple[int, int] = (84, 84)) -> list[tupl
         y, x = 42 + row * (cell_h + 18), x0 + col * (cell_w + gap)
         boxes.append((y, y + cell_h, x, x + cell_w))
     return boxes
+
+
+def full_scale(height: int, frame_shape: tuple[int, int] = (84, 84)) -> int:
+    """The smallest k for which a full frame ``height`` pixels tall, upscaled k times, leaves room for
+    :func:`input_panel`'s 2x2 grid beside it (1 for the builtins' 400- and 500-pixel renders; 7 for a 64-pixel one)."""
+    need = input_cells(0, frame_shape)[-1][1]  # the grid's bottom edge; it does not depend on the side
+    return max(1, -(-need // max(1, int(height))))
 
 
 def input_panel(obs: np.ndarray, side: int) -> np.ndarray:
@@ -141,6 +149,7 @@ def compose_frame(full: np.ndarray, obs84: np.ndarray, step: int, action: int, l
     head = f"step {int(step)}" if episode is None else f"episode {int(episode)}   step {int(step)}"
     _text(out, head + ("" if seed is None else f"   (seed {int(seed)})"), 10, base["step"])
     name = names[action] if 0 <= action < len(names) else ""
+    name = "" if name == f"action {int(action)}" else name  # a generic name says nothing the index does not
     _text(out, f"action {int(action)}" + (f": {name}" if name else ""), 10, base["action"], CHOSEN)
     x = _text(out, "logits", 10, base["logits"])
     if len(logits):
@@ -245,32 +254,26 @@ class VideoFile:
 
 
 # ----------------------------------------------------------------------------- vkd video
-def env_name(env_id: str) -> str | None:
-    from vkd_env.envs import ENV_IDS
+def env_arg(env_id: str) -> str:
+    """The ``--env`` that names the task of a checkpoint's or bag's ``env_id``: a builtin's short name
+    (``vkd/CartPolePixels-v0`` -> ``cartpole``), else the gymnasium id itself."""
+    from vkd_env.envs import _builtin
 
-    return next((name for name, eid in ENV_IDS.items() if eid == env_id), None)
-
-
-def native_fps(env: str | None) -> float:
-    """The env's own render rate (gymnasium's ``render_fps``: CartPole 50, Acrobot 15); 30 if unknown."""
-    if env is None:
-        return 30.0
-    from vkd_env.envs import base_class
-
-    return float(base_class(env).metadata.get("render_fps", 30))
+    return _builtin(env_id) or env_id
 
 
 def load_checked(path: str, env: str, teacher: str | None = None):
-    """``load_policy`` for a video of ``env``, refusing by name a checkpoint for another env and a
-    head whose teacher is not there (before any teacher is loaded)."""
-    from vkd_env.envs import ENV_IDS
+    """``load_policy`` for a video of ``env`` (a builtin or any gymnasium id :func:`vkd_env.envs.spec` accepts),
+    refusing by name a checkpoint for another env and a head whose teacher is not there (before any teacher
+    is loaded)."""
+    from vkd_env.envs import spec
     from vkd_policy import checkpoint, load_policy, paths
 
+    task = spec(env)  # an unknown id, no rgb_array render, continuous actions: refused here
     meta = checkpoint.load(path).metadata
-    if meta["env_id"] != ENV_IDS[env]:
-        other = env_name(meta["env_id"])
-        raise VkdError(f"{path} is a policy for {meta['env_id']}, not {ENV_IDS[env]} (--env {env})",
-                       f"pass --env {other}" if other else f"pass a checkpoint for {env}")
+    if meta["env_id"] != task.id:
+        raise VkdError(f"{path} is a policy for {meta['env_id']}, not {task.id} (--env {env})",
+                       f"pass --env {env_arg(meta['env_id'])}, or a checkpoint for {env}")
     if meta["head"] != "teacher" and teacher is None:
         named = meta.get("teacher")
         if not named:
@@ -283,31 +286,43 @@ def load_checked(path: str, env: str, teacher: str | None = None):
                            "that holds it")
     if teacher is not None and not Path(teacher).is_file():
         raise VkdError(f"--teacher {teacher} does not exist", "pass the teacher checkpoint the head was distilled from")
-    return load_policy(path, teacher=teacher)
+    return load_policy(path, teacher=teacher, expect_actions=task.n_actions)
+
+
+def _video_env(env: str):
+    """The env a video steps, as :func:`vkd_train.learn.evaluation.trace` steps it, rendering ``rgb_array``,
+    and its step limit (a builtin: ``MAX_STEPS``; a gymnasium id truncates by its own time limit)."""
+    from vkd_env.envs import MAX_STEPS, GymPixelEnv, PixelEnv, _builtin
+
+    name = _builtin(env)
+    if name is not None:
+        return PixelEnv(name, renderer="fast", render_mode="rgb_array"), MAX_STEPS
+    return GymPixelEnv(env, render_mode="rgb_array"), None
 
 
 def policy_video(policy, env: str, episodes: int, out: str | Path, seed: int = 0, fps: float | None = None,
                  max_steps: int | None = None, progress: bool = False) -> dict:
     """Write ``episodes`` greedy episodes of ``policy`` in ``env`` (episode k seeded ``seed + k``)
     into one video; returns what it wrote and every step (episode, t, action, logits, reward)."""
-    from vkd_env.envs import MAX_STEPS, PixelEnv
+    from vkd_env.envs import action_names, render_fps
 
     if episodes < 1:
         raise VkdError(f"--episodes {episodes} is not a number of episodes", "pass --episodes 1 or more")
     if max_steps is not None and max_steps < 1:
         raise VkdError(f"--max-steps {max_steps} is not a number of steps", "pass --max-steps 1 or more")
-    limit = min(MAX_STEPS, max_steps or MAX_STEPS)
-    fps = native_fps(env) if fps is None else fps
-    names = ACTION_NAMES.get(env)
+    pixel_env, limit = _video_env(env)
+    limits = [x for x in (limit, max_steps) if x is not None]
+    limit = min(limits) if limits else float("inf")
     steps, returns, lengths = [], [], []
     bar = None
-    with VideoFile(out, fps) as video:
-        if progress:
-            from tqdm import tqdm
+    try:
+        fps = render_fps(pixel_env) if fps is None else fps
+        names = action_names(pixel_env)
+        with VideoFile(out, fps) as video:
+            if progress:
+                from tqdm import tqdm
 
-            bar = tqdm(total=episodes, desc=f"video {Path(out).name}", unit="ep")
-        pixel_env = PixelEnv(env, renderer="fast", render_mode="rgb_array")
-        try:
+                bar = tqdm(total=episodes, desc=f"video {Path(out).name}", unit="ep")
             for episode in range(episodes):
                 obs, _ = pixel_env.reset(seed=seed + episode)
                 done, t, ret = False, 0, 0.0
@@ -316,6 +331,9 @@ def policy_video(policy, env: str, episodes: int, out: str | Path, seed: int = 0
                     logits = policy.logits(obs[None])[0]
                     action = int(np.argmax(logits))
                     note = f"left: the env's {full.shape[1]}x{full.shape[0]} render"
+                    k = full_scale(full.shape[0], obs.shape[1:])  # a small render is enlarged to fit the panel
+                    if k > 1:
+                        full, note = upscale(full, k), f"{note} x{k}"
                     video.write(compose_frame(full, obs, t, action, logits, episode=episode, seed=seed + episode,
                                               ret=ret, action_names=names, note=note))
                     obs, reward, terminated, truncated, _ = pixel_env.step(action)
@@ -329,10 +347,10 @@ def policy_video(policy, env: str, episodes: int, out: str | Path, seed: int = 0
                 if bar is not None:
                     bar.update(1)
                     bar.set_postfix(ret=f"{ret:.1f}")
-        finally:
-            pixel_env.close()
-            if bar is not None:
-                bar.close()
+    finally:
+        pixel_env.close()
+        if bar is not None:
+            bar.close()
     return {"out": str(out), "env": env, "episodes": episodes, "seed": seed, "frames": video.frames,
             "size": list(video.size), "fps": fps, "codec": video.codec, "returns": returns, "lengths": lengths,
             "steps": steps}
@@ -340,7 +358,10 @@ def policy_video(policy, env: str, episodes: int, out: str | Path, seed: int = 0
 
 def run(args: argparse.Namespace) -> int:
     """``vkd video``."""
-    VideoFile(args.out, args.fps if args.fps is not None else native_fps(args.env)).abort()  # --out, --fps first
+    from vkd_env.envs import render_fps
+
+    # --env (an unknown id, no rgb_array render: refused), --out and --fps first
+    VideoFile(args.out, args.fps if args.fps is not None else render_fps(args.env)).abort()
     if args.max_steps is not None and args.max_steps < 1:
         raise VkdError(f"--max-steps {args.max_steps} is not a number of steps", "pass --max-steps 1 or more")
     policy = load_checked(args.policy, args.env, args.teacher)
@@ -402,6 +423,19 @@ def read_frames(path: str | Path) -> tuple[np.ndarray, np.ndarray] | None:
             np.stack(frames)[order] if frames else np.zeros((0, 84, 84), np.uint8))
 
 
+def _bag_env(env: str | None) -> tuple[tuple[str, ...] | None, float]:
+    """(action names, render fps) of a bag's env; (None, DEFAULT_FPS) where it names none or its env cannot be
+    made here (a bag from elsewhere: the video needs no env, only its frames)."""
+    from vkd_env.envs import DEFAULT_FPS, action_names, render_fps
+
+    if env is None:
+        return None, DEFAULT_FPS
+    try:
+        return action_names(env), render_fps(env)
+    except VkdError:
+        return None, DEFAULT_FPS
+
+
 def bag_video(bag: str | Path, episode: int, out: str | Path, fps: float | None = None, progress: bool = False) -> dict:
     """Write recorded episode ``episode`` (its number in the bag's transitions) of KD bag ``bag``: the
     84x84 frame upscaled on the left (``/vkd/frame``, or the observation's newest frame in bags without
@@ -414,8 +448,9 @@ def bag_video(bag: str | Path, episode: int, out: str | Path, fps: float | None 
     if not bag.exists():
         raise VkdError(f"bag {bag} does not exist", "pass a bag directory written by `vkd record --out`")
     env_id = (read_metadata(bag).get("custom_data") or {}).get("env_id", "")
-    env = env_name(env_id)
-    fps = native_fps(env) if fps is None else fps
+    env = env_arg(env_id) if env_id else None
+    names, env_fps = _bag_env(env)
+    fps = env_fps if fps is None else fps
     video = VideoFile(out, fps)
     try:
         arrays = read_bag(bag)
@@ -439,7 +474,6 @@ def bag_video(bag: str | Path, episode: int, out: str | Path, fps: float | None 
                                f"({len(missing)} missing)", "the bag is damaged; re-record it")
         source = (f"left: {bf.FRAME} (84x84 mono8) x{BAG_SCALE}" if by_stamp is not None else
                   f"left: the observation's newest frame x{BAG_SCALE} (no {bf.FRAME} in this bag)")
-        names = ACTION_NAMES.get(env) if env else None
         bar = None
         if progress:
             from tqdm import tqdm

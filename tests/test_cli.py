@@ -35,7 +35,7 @@ def test_user_mistakes_give_usage_errors_not_tracebacks():
     done = subprocess.run([VKD, "evaluate", "--policy", teacher, "--env", "pong"], capture_output=True, text=True)
     assert done.returncode == 2 and "unknown env 'pong'" in done.stderr and "Traceback" not in done.stderr
     done = subprocess.run([VKD, "video", "--policy", teacher, "--env", "pong", "--out", "x.mp4"], capture_output=True, text=True)
-    assert done.returncode == 2 and "invalid choice" in done.stderr and "Traceback" not in done.stderr
+    assert done.returncode == 2 and "unknown env 'pong'" in done.stderr and "Traceback" not in done.stderr
 
 
 def test_bench_render_prints_side_by_side_rates_and_ratios_as_json():

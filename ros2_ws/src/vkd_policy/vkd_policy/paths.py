@@ -9,8 +9,6 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-ENV_NAMES = ("cartpole", "acrobot")
-
 
 def repo_root() -> Path:
     """The vkd checkout this code runs from (or ``$VKD_HOME``)."""
@@ -36,3 +34,27 @@ def default_teacher_path(env: str, seed: int = 0) -> Path:
 def default_head_path(env: str, head: str, seed: int = 0) -> Path:
     """The shipped distilled head for ``env`` (``models/heads/<env>_seed<N>_<head>.pt``)."""
     return models_dir() / "heads" / f"{env}_seed{seed}_{head}.pt"
+
+
+def shipped_teacher(env: str, seed: int = 0) -> Path:
+    """:func:`default_teacher_path`, or a VkdError naming the missing file and the command that makes it (vkd
+    ships teachers for the builtins only; any other env's is trained here)."""
+    from vkd_env.errors import VkdError
+
+    path = default_teacher_path(env, seed)
+    if not path.is_file():
+        raise VkdError(f"no shipped teacher for {env}: {path} does not exist",
+                       f"train one with `vkd teacher --env {env} --seed {seed} --route staged --out {path}`")
+    return path
+
+
+def shipped_head(env: str, head: str, seed: int = 0) -> Path:
+    """:func:`default_head_path`, or a VkdError naming the missing file and how to distil it."""
+    from vkd_env.errors import VkdError
+
+    path = default_head_path(env, head, seed)
+    if not path.is_file():
+        raise VkdError(f"no shipped {head} head for {env}: {path} does not exist",
+                       f"distil one: `vkd record --teacher {default_teacher_path(env, seed)} --env {env} --out BAG`, "
+                       f"`vkd distill --bag BAG --head {head} --out DIR`, then copy DIR/best.pt to {path}")
+    return path

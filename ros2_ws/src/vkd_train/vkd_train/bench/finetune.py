@@ -4,7 +4,8 @@ minibatch's frames again in every PPO epoch, side by side in one run with the sa
 
 Both routes compute the same features (re-encoding the same frames); they differ only by the float
 rounding of differently batched convolutions (not checked here) and in time. The evaluation episodes of the curve are left out (one point
-at the start and at the end), so the rate is rollout + update."""
+at the start and at the end), so the rate is rollout + update. The students are the shipped heads of ``--env``
+(``models/heads/<env>_seed0_<head>.pt``): an env without them is refused before any run, saying how to distil one."""
 from __future__ import annotations
 
 import argparse
@@ -18,10 +19,11 @@ from vkd_train.learn import finetune as ft
 
 
 def measure(env: str, head: str, steps: int, seed: int, unfreeze_last: bool = False) -> dict:
+    student = paths.shipped_head(env, head)
     out: dict = {"env": env, "head": head, "steps": steps, "unfreeze_last": unfreeze_last}
     for route, recompute in (("cached", False), ("recompute", True)):
         with tempfile.TemporaryDirectory() as tmp:
-            cfg = {**ft.DEFAULTS, "env": env, "seed": seed, "steps": steps, "student": str(paths.default_head_path(env, head)),
+            cfg = {**ft.DEFAULTS, "env": env, "seed": seed, "steps": steps, "student": str(student),
                    "random_head": None, "teacher": None, "out": str(Path(tmp) / "ft"), "eval_episodes": 1,
                    "final_episodes": 1, "chunk": max(1, steps // (ft.DEFAULTS["n_envs"] * ft.DEFAULTS["n_steps"])),
                    "unfreeze_last": unfreeze_last}
@@ -34,6 +36,11 @@ def measure(env: str, head: str, steps: int, seed: int, unfreeze_last: bool = Fa
 
 
 def run(args: argparse.Namespace) -> int:
+    from vkd_env.envs import spec
+
+    spec(args.env)  # an unknown id, no rgb_array render, continuous actions: refused first
+    for head in args.heads:  # every student there before the first run starts
+        paths.shipped_head(args.env, head)
     rows = [measure(args.env, head, args.steps, args.seed, args.unfreeze_last) for head in args.heads]
     if args.json:
         print(json.dumps(rows, indent=2))

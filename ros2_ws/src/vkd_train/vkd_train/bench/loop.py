@@ -3,10 +3,11 @@
 For each head: ``env_node`` + ``head_node`` (real processes, lockstep) run ``--steps`` steps;
 reported are lockstep steps/s and the frame->action latency p50/p99 as env_node measures it (from
 publishing an observation to receiving the action that answers it), side by side with the
-in-process loop (``PixelEnv.step`` + ``Policy.act`` at batch 1: steps/s and policy latency).
-Targets on 2 cores: >= 400 lockstep steps/s with the angle head; p99 frame->action <= 5 ms.
-Heads without a shipped checkpoint are benchmarked with freshly initialised weights (speed does not
-depend on the weights); the teacher is the shipped one for ``--env``.
+in-process loop (``PixelEnv.step``, or ``GymPixelEnv.step`` for a gymnasium id, + ``Policy.act`` at batch 1:
+steps/s and policy latency). Targets on 2 cores: >= 400 lockstep steps/s with the angle head; p99 frame->action
+<= 5 ms. Heads without a shipped checkpoint are benchmarked with freshly initialised weights (speed does not
+depend on the weights); the teacher is the shipped one for ``--env`` (``models/teachers/<env>_seed0.pt``: an env
+without one is refused before any node starts, with the ``vkd teacher`` command that makes it).
 
 ``--input`` picks how frames reach the head (several side by side in one run, ratios printed):
 ``stacked`` (env_node's 8UC4 stacks, the fast path), ``mono8`` (84x84 grey frames, the head stacks
@@ -50,10 +51,11 @@ SOAK_RSS_MB = 20.0
 def in_process(policy, env: str, steps: int, seed: int) -> dict:
     import torch
 
-    from vkd_env.envs import PixelEnv
+    from vkd_env.envs import GymPixelEnv, PixelEnv, _builtin
 
     torch.set_num_threads(1)
-    e = PixelEnv(env)
+    name = _builtin(env)
+    e = PixelEnv(name) if name is not None else GymPixelEnv(env)
     obs, _ = e.reset(seed=seed)
     lat = []
     start = time.perf_counter()
@@ -130,23 +132,42 @@ def over_ros(env: str, head: str, teacher: Path, ckpt: Path | None, steps: int, 
     return out
 
 
-def measure(env: str, steps: int, seed: int, heads=HEADS, inputs=("stacked",), namespace: str = "/") -> list[dict]:
-    from vkd_policy import load_policy, make_head
-    from vkd_policy.paths import default_head_path, default_teacher_path
+def shipped_teacher(env: str) -> Path:
+    """The shipped teacher the bench runs for ``env``; an unknown env, or one without a shipped teacher, is refused
+    (VkdError) before any node starts."""
+    from vkd_env.envs import spec
+    from vkd_policy.paths import shipped_teacher as teacher_of
+
+    spec(env)  # an unknown id, no rgb_array render, continuous actions: refused first
+    return teacher_of(env)
+
+
+def head_checkpoint(env: str, head: str, teacher: Path, tpol, tmp: Path) -> Path | None:
+    """The shipped ``head`` for ``env``, else one with freshly initialised weights written into ``tmp`` (speed
+    does not depend on the weights); None for the teacher itself."""
+    from vkd_policy import make_head
+    from vkd_policy.paths import default_head_path
     from vkd_policy.policy import save_head
 
-    teacher = default_teacher_path(env)
+    if head == "teacher":
+        return None
+    ckpt = default_head_path(env, head)
+    if not ckpt.is_file():
+        ckpt = tmp / f"{head}.pt"
+        save_head(ckpt, head, make_head(head, tpol.n_actions), tpol.n_actions, tpol.metadata["env_id"],
+                  tpol.metadata["encoder_sha256"], str(teacher), {"bench": True})
+    return ckpt
+
+
+def measure(env: str, steps: int, seed: int, heads=HEADS, inputs=("stacked",), namespace: str = "/") -> list[dict]:
+    from vkd_policy import load_policy
+
+    teacher = shipped_teacher(env)
     tmp = Path(tempfile.mkdtemp(prefix="vkd-bench-loop-"))
     tpol = load_policy(teacher)
     rows = []
     for head in heads:
-        ckpt = None
-        if head != "teacher":
-            ckpt = default_head_path(env, head)
-            if not ckpt.is_file():
-                ckpt = tmp / f"{head}.pt"
-                save_head(ckpt, head, make_head(head, tpol.n_actions), tpol.n_actions, tpol.metadata["env_id"],
-                          tpol.metadata["encoder_sha256"], str(teacher), {"bench": True})
+        ckpt = head_checkpoint(env, head, teacher, tpol, tmp)
         policy = tpol if head == "teacher" else load_policy(ckpt, teacher=teacher)
         local = in_process(policy, env, min(steps, 2000), seed)
         for kind in inputs:
@@ -156,10 +177,12 @@ def measure(env: str, steps: int, seed: int, heads=HEADS, inputs=("stacked",), n
 
 
 def soak(env: str, steps: int, seed: int, head: str, input: str, namespace: str = "/") -> dict:
-    from vkd_policy.paths import default_head_path, default_teacher_path
+    from vkd_policy import load_policy
 
-    ckpt = None if head == "teacher" else default_head_path(env, head)
-    r = over_ros(env, head, default_teacher_path(env), ckpt, steps, seed, input, soak=True, namespace=namespace)
+    teacher = shipped_teacher(env)
+    with tempfile.TemporaryDirectory(prefix="vkd-bench-soak-") as tmp:
+        ckpt = head_checkpoint(env, head, teacher, load_policy(teacher), Path(tmp))
+        r = over_ros(env, head, teacher, ckpt, steps, seed, input, soak=True, namespace=namespace)
     c = r["env_counts"]
     # lockstep: every step applied exactly one answer; nothing refused or answered twice, no answer missing
     r["no_lost_or_repeated_step"] = c["stale"] == c["duplicate"] == c["malformed"] == 0

@@ -6,6 +6,8 @@
 4. print a table (returns over ROS, head parameters, training time) and write a plot.
 
 Everything goes to ``runs/demo/<timestamp>/`` (``--out`` to choose); nothing in the repository changes.
+``--env`` takes any task vkd takes; its teacher is ``--teacher`` or the shipped ``models/teachers/<env>_seed0.pt``
+(missing: refused before any work, with the ``vkd teacher`` command that trains it).
 """
 from __future__ import annotations
 
@@ -47,15 +49,16 @@ def plot(rows: list[dict], path: Path, env: str) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from vkd_policy import count_parameters, make_head
-    from vkd_policy.paths import default_teacher_path
+    from vkd_policy.paths import shipped_teacher
     from vkd_train.learn.distill import distill
     from vkd_train.launch.ros_eval import evaluate_over_ros
 
     env = args.env
-    teacher = Path(args.teacher) if args.teacher else default_teacher_path(env, 0)
+    spec(env)  # an unknown id, no rgb_array render, continuous actions: refused before any work
+    teacher = Path(args.teacher) if args.teacher else shipped_teacher(env, 0)
     if not teacher.is_file():
-        raise VkdError(f"no shipped teacher at {teacher}",
-                       f"train one: vkd teacher --env {env} --seed 0 --route staged --out {teacher}")
+        raise VkdError(f"--teacher {teacher} does not exist",
+                       f"pass a teacher checkpoint for {env}, or leave --teacher out for the shipped one")
     out = Path(args.out) if args.out else Path("runs/demo") / time.strftime("%Y%m%d-%H%M%S")
     out.mkdir(parents=True, exist_ok=True)
     bag = out / "bag"

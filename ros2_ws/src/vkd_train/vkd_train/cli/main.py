@@ -13,7 +13,6 @@ from typing import Callable
 
 from vkd_env.errors import VkdError
 
-ENVS = ("cartpole", "acrobot")  # the builtin envs (fast renderers); commands that say so take any gymnasium id
 ANY_ENV = "cartpole, acrobot, or any gymnasium id with rgb_array rendering and discrete actions (e.g. LunarLander-v3)"
 
 
@@ -122,12 +121,13 @@ def build_parser() -> argparse.ArgumentParser:
                        "concatenated, into one video: per step the env's full-size render beside the policy's 84x84 input, "
                        "with step, action and logits drawn below.")
     p.add_argument("--policy", required=True, help="a teacher or head checkpoint (a head is composed with its teacher)")
-    p.add_argument("--env", choices=ENVS, required=True, help="pixel environment")
+    p.add_argument("--env", type=_env, required=True, metavar="ENV", help=f"pixel environment: {ANY_ENV}")
     p.add_argument("--episodes", type=POSITIVE_INT, default=1, help="episodes, one after another in one file (default 1)")
     p.add_argument("--out", required=True, help="video file to write: .mp4 (mp4v), or .avi (MJPG); an existing file is replaced")
     p.add_argument("--teacher", default=None, help="teacher checkpoint for a head (default: the one the head names)")
-    p.add_argument("--fps", type=POSITIVE, default=None, help="frames per second (default: the env's own, CartPole 50, Acrobot 15)")
-    p.add_argument("--max-steps", type=POSITIVE_INT, default=None, help="at most this many steps per episode (default: all, up to 500)")
+    p.add_argument("--fps", type=POSITIVE, default=None, help="frames per second (default: the env's render_fps)")
+    p.add_argument("--max-steps", type=POSITIVE_INT, default=None,
+                   help="at most this many steps per episode (default: all, up to the env's time limit)")
     _seed(p)
     p.set_defaults(func=_target("vkd_train.learn.video:run"))
 
@@ -177,7 +177,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("path", help="bag directory")
     q.add_argument("--episode", type=COUNT, default=0, help="the recorded episode number (default 0; `vkd bag info` counts them)")
     q.add_argument("--out", required=True, help="video file to write: .mp4 (mp4v), or .avi (MJPG); an existing file is replaced")
-    q.add_argument("--fps", type=POSITIVE, default=None, help="frames per second (default: the env's own, CartPole 50, Acrobot 15)")
+    q.add_argument("--fps", type=POSITIVE, default=None, help="frames per second (default: the env's render_fps)")
     q.set_defaults(func=_target("vkd_train.learn.video:run_bag"))
 
     p = sub.add_parser("agreement", help="action agreement and KL of a student against a recorded teacher")
@@ -302,7 +302,8 @@ def build_parser() -> argparse.ArgumentParser:
     _json(q)
     q.set_defaults(func=_target("vkd_train.bench.dataset:run"))
     q = bench.add_parser("loop", help="lockstep steps/s and latency over ROS vs in-process")
-    q.add_argument("--env", choices=ENVS, default="cartpole", help="pixel environment (default cartpole)")
+    q.add_argument("--env", type=_env, default="cartpole", metavar="ENV",
+                   help=f"pixel environment (default cartpole): {ANY_ENV}; needs its teacher in models/teachers/")
     q.add_argument("--steps", type=POSITIVE_INT, default=2000, help="steps measured per head over ROS")
     q.add_argument("--heads", nargs="+", default=["teacher", "d512", "d16", "d8", "angle", "amplitude"],
                    choices=["teacher", *HEADS], help="heads to measure (default: all)")
@@ -318,7 +319,8 @@ def build_parser() -> argparse.ArgumentParser:
     _namespace(q)
     q.set_defaults(func=_target("vkd_train.bench.loop:run"))
     q = bench.add_parser("finetune", help="vkd finetune's env steps/s: cached frozen features vs re-encoding every epoch")
-    q.add_argument("--env", choices=ENVS, default="cartpole", help="pixel environment (default cartpole)")
+    q.add_argument("--env", type=_env, default="cartpole", metavar="ENV",
+                   help=f"pixel environment (default cartpole): {ANY_ENV}; needs its heads in models/heads/")
     q.add_argument("--heads", nargs="+", choices=HEADS, default=["d8", "angle", "amplitude"],
                    help="shipped heads to fine-tune (default d8 angle amplitude)")
     q.add_argument("--steps", type=POSITIVE_INT, default=8192, help="env steps per route and head (default 8192)")
@@ -359,8 +361,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("demo", help="the whole pipeline at small scale (what `make demo` runs)")
     _seed(p)
-    p.add_argument("--env", choices=ENVS, default="cartpole", help="pixel environment (default cartpole)")
-    p.add_argument("--teacher", default=None, help="teacher checkpoint (default: the shipped seed-0 teacher)")
+    p.add_argument("--env", type=_env, default="cartpole", metavar="ENV", help=f"pixel environment (default cartpole): {ANY_ENV}")
+    p.add_argument("--teacher", default=None, help="teacher checkpoint (default: the shipped seed-0 teacher, models/teachers/)")
     p.add_argument("--episodes", type=POSITIVE_INT, default=6, help="teacher episodes to record")
     p.add_argument("--epochs", type=POSITIVE_INT, default=10, help="distillation epochs per head")
     p.add_argument("--deploy-episodes", type=POSITIVE_INT, default=5, help="episodes per deployed policy over ROS 2")

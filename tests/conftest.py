@@ -13,6 +13,14 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 INSTALL = ROOT / "ros2_ws" / "install"
 
+# One BLAS/OpenMP thread per process, set before anything imports torch and inherited by every node and
+# command a test starts: `make test` runs one xdist worker per core, and a worker's torch on 2 threads
+# besides a node or a second worker oversubscribes the cores; tiny ops then spin-wait (measured under
+# load: a 1-round DAgger bootstrap 38.8 s on torch's default 2 threads, 7.6 s on 1). A command that sets
+# its own threads (`--threads`, head_node's `threads`) still does.
+for _var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
 # One DDS domain per test run, never the shell's, discovery kept on loopback: a domain in 1..50 that
 # this run holds a lock on (vkd's own loops take 51..100 the same way), so parallel runs never meet.
 from vkd_train.launch.processes import claim_domain  # noqa: E402

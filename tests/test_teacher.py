@@ -86,18 +86,22 @@ def test_the_direct_route_trains_from_pixels_on_both_envs_and_exports_loadable_t
 
     out = tmp_path / "direct.pt"
     acrobot = subprocess.run([VKD, "teacher", "--env", "acrobot", "--route", "direct", "--direct-steps", "1024",
-                              "--seed", "0", "--out", str(tmp_path / "acrobot.pt"), "--threads", "1", "--preprocess", "scale"],
+                              "--seed", "0", "--out", str(tmp_path / "acrobot.pt"), "--threads", "1", "--preprocess", "scale",
+                              "--eval-episodes", "5"],
                              capture_output=True, text=True, timeout=600)
     assert acrobot.returncode == 0, acrobot.stdout[-2000:] + acrobot.stderr[-2000:]
     plain = load_policy(tmp_path / "acrobot.pt")
     assert plain.logits(np.zeros((1, 4, 84, 84), np.uint8)).shape == (1, 3)
     # --preprocess travels with the checkpoint (its contract's value too); a resume with another is refused
     assert plain.metadata["preprocess"] == "scale" == plain.encoder.preprocess == plain.contract.value
+    assert plain.metadata["config"]["eval_episodes"] == 5  # --eval-episodes: the final evaluation's size, in the checkpoint
+    final = [json.loads(line) for line in open(tmp_path / "acrobot.pt.work/log.jsonl") if '"done"' in line][-1]
+    assert final["eval_mean"] == round(plain.metadata["config"]["eval_mean"], 2)
     other = subprocess.run([VKD, "teacher", "--env", "acrobot", "--route", "direct", "--direct-steps", "1024", "--seed", "0",
                             "--out", str(tmp_path / "acrobot.pt"), "--force"], capture_output=True, text=True, timeout=120)
     assert other.returncode == 2 and "another configuration" in other.stderr, other.stderr
     done = subprocess.run([VKD, "teacher", "--env", "cartpole", "--route", "direct", "--direct-steps", "1024",
-                           "--seed", "0", "--out", str(out), "--threads", "1"], capture_output=True, text=True, timeout=600)
+                           "--seed", "0", "--out", str(out), "--threads", "1", "--eval-episodes", "5"], capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
     events = [json.loads(line) for line in open(str(out) + ".work/log.jsonl")]
     assert [e["env_steps"] for e in events if e["event"] == "direct"] == [1024]  # the pixel PPO ran
@@ -112,7 +116,7 @@ def test_the_direct_route_trains_from_pixels_on_both_envs_and_exports_loadable_t
     assert again.returncode == 2 and "already exists" in again.stderr and "Traceback" not in again.stderr
     # a longer run resumes from the saved PPO model instead of starting over
     longer = subprocess.run([VKD, "teacher", "--env", "cartpole", "--route", "direct", "--direct-steps", "2048",
-                             "--seed", "0", "--out", str(out), "--threads", "1", "--force"],
+                             "--seed", "0", "--out", str(out), "--threads", "1", "--force", "--eval-episodes", "5"],
                             capture_output=True, text=True, timeout=600)
     assert longer.returncode == 0, longer.stdout[-2000:] + longer.stderr[-2000:]
     events = [json.loads(line) for line in open(str(out) + ".work/log.jsonl")]

@@ -31,7 +31,7 @@ def vkd(*args, timeout=600):
 def test_a_task_vkd_does_not_ship_goes_from_teacher_to_head_node(tmp_path):
     teacher = tmp_path / "teacher.pt"
     done = vkd("teacher", "--env", TOY, "--route", "staged", "--state-steps", "10000", "--rounds", "1", "--updates", "200",
-               "--finetune-steps", "0", "--out", str(teacher), "--threads", "1")
+               "--finetune-steps", "0", "--out", str(teacher), "--threads", "1", "--eval-episodes", "20")
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     final = [json.loads(line) for line in open(str(teacher) + ".work/log.jsonl") if '"done"' in line][-1]
     assert final["eval_mean"] > 0.0, final  # a random walk mostly times out at -2.0

@@ -100,7 +100,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--finetune-steps", type=COUNT, default=20_000,
                    help="staged: pixel PPO steps, run only if the bootstrap misses its target (0 = never)")
     p.add_argument("--direct-steps", type=POSITIVE_INT, default=1_000_000, help="direct: pixel PPO env steps")
-    p.add_argument("--eval-seed", type=COUNT, default=1_000_000, help="seed of the final 100-episode evaluation")
+    p.add_argument("--eval-seed", type=COUNT, default=1_000_000, help="seed of the final evaluation's episode 0")
+    p.add_argument("--eval-episodes", type=POSITIVE_INT, default=100,
+                   help="episodes of the final evaluation, saved in the checkpoint (default 100, the paper's)")
     p.add_argument("--threads", type=POSITIVE_INT, default=2, help="torch CPU threads")
     p.add_argument("--preprocess", choices=("invert_diff", "invert", "scale"), default="invert_diff",
                    help="the encoder's input preprocessing (default invert_diff: inverted newest frame + scaled differences; "

@@ -465,13 +465,14 @@ def run(args: argparse.Namespace) -> int:
     else:
         student = direct(args.env, args.seed, args.direct_steps, log, work)
         env_steps += args.direct_steps
-    final = evaluate(student.act, args.env, episodes=100, seed=args.eval_seed, progress=True, desc="final evaluation")
+    episodes = getattr(args, "eval_episodes", 100)
+    final = evaluate(student.act, args.env, episodes=episodes, seed=args.eval_seed, progress=True, desc="final evaluation")
     # wall time of the whole training, earlier (resumed) runs included: the stages' own times
     earlier = [json.loads(line) for line in open(work / "log.jsonl")]
     wall = sum(e.get("wall_s", 0.0) for e in earlier if e["event"] in ("state_teacher", "bootstrap", "finetune", "direct")
                and e.get("status") != "resumed") + final["wall_s"]
     config.update(env_steps=env_steps, wall_s=round(wall, 1), eval_mean=final["mean"], eval_std=final["std"],
-                  eval_seed=args.eval_seed, threads=args.threads)
+                  eval_seed=args.eval_seed, eval_episodes=episodes, threads=args.threads)
     save_teacher(out, student.encoder, student.head, task.id, config)
     log("done", out=str(out), eval_mean=round(final["mean"], 2), eval_std=round(final["std"], 2), env_steps=env_steps,
         wall_s=round(wall, 1), solved=None if task.reward_threshold is None else final["mean"] >= task.reward_threshold)

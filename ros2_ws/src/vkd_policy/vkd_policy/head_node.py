@@ -18,7 +18,7 @@
   frame size (warned). A frame with the last one's stamp, frame id and bytes is a resend: answered
   again from the same stack, never decoded or pushed twice; the same stamp with other bytes is a new frame
   (counted as ``repeated_stamps``, warned: the stream does not set ``header.stamp``);
-* parameters: ``head`` (teacher|d512|d16|d8|angle|amplitude), ``env`` (cartpole|acrobot),
+* parameters: ``head`` (teacher|d512|d16|d8|angle|amplitude), ``env`` (a builtin name or any gymnasium id),
   ``teacher_checkpoint`` (empty: the shipped ``models/teachers/<env>_seed0.pt``), ``head_checkpoint``
   (one file, used whatever ``head`` is; empty: the one for ``head`` in ``heads_dir``), ``heads_dir``
   (one checkpoint per head, ``<heads_dir>/<env>_seed0_<head>.pt`` or ``<heads_dir>/<head>/best.pt``;

@@ -31,7 +31,7 @@ from pathlib import Path
 import torch
 import torch.nn.functional as F
 
-from vkd_env.envs import ENV_IDS
+from vkd_env.envs import _builtin
 from vkd_env.errors import VkdError
 from vkd_policy import circuit_c, count_parameters, make_head
 from vkd_policy.policy import Policy, load_policy, save_head
@@ -143,8 +143,8 @@ def distill(cfg: dict, progress: bool = True) -> dict:
     data = ds.load(cfg["bag"], budget=cfg["budget"], seed=cfg["seed"])
     teacher_path = resolve_teacher(data, cfg["bag"], cfg.get("teacher"))
     teacher = load_policy(teacher_path, expect_head="teacher")
-    # a builtin's short name (cartpole|acrobot), else the task's gymnasium id (LunarLander-v3)
-    env_name = next((k for k, v in ENV_IDS.items() if v == teacher.metadata["env_id"]), teacher.metadata["env_id"])
+    # a builtin's short name, else the task's gymnasium id (LunarLander-v3)
+    env_name = _builtin(teacher.metadata["env_id"]) or teacher.metadata["env_id"]
     n_actions = data.n_actions
     head = make_head(cfg["head"], n_actions, backend=cfg["backend"])
     quantum = cfg["head"] in QUANTUM

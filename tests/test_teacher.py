@@ -122,3 +122,30 @@ def test_the_direct_route_trains_from_pixels_on_both_envs_and_exports_loadable_t
     events = [json.loads(line) for line in open(str(out) + ".work/log.jsonl")]
     assert any(e["event"] == "direct" and e.get("status") == "resumed" and e["env_steps_done"] == 1024 for e in events)
     assert [e["env_steps"] for e in events if e["event"] == "direct" and "env_steps" in e] == [1024, 2048]
+
+
+def test_an_interrupted_state_ppo_continues_from_its_last_save_with_its_vecnormalize(tmp_path, monkeypatch):
+    """The state PPO saves itself (and its VecNormalize) every STATE_SAVE_EVERY steps; a rerun after an
+    interruption loads that save and trains only the steps still to come."""
+    from stable_baselines3 import PPO
+
+    from vkd_train.learn import teacher as t
+
+    monkeypatch.setitem(t.STATE_PPO, "acrobot", dict(n_envs=2, steps=256, normalize=True,
+                                                      kwargs=dict(n_steps=64, batch_size=64, n_epochs=1, gamma=0.99)))
+    monkeypatch.setattr(t, "STATE_SAVE_EVERY", 128)
+    work = tmp_path / "work"
+    first = t.state_teacher("acrobot", 0, work, Log(work / "log.jsonl"))
+    assert (work / "state_teacher.partial.zip").is_file() and (work / "state_teacher.partial_vecnormalize.pkl").is_file()
+    (work / "state_teacher.zip").unlink()  # as if stopped after the last periodic save
+    monkeypatch.setitem(t.STATE_PPO, "acrobot", {**t.STATE_PPO["acrobot"], "steps": 512})
+    again = t.state_teacher("acrobot", 0, work, Log(work / "log.jsonl"))
+    events = [json.loads(line) for line in open(work / "log.jsonl")]
+    resumed = [e for e in events if e.get("status") == "resumed"]
+    assert resumed and resumed[-1]["env_steps_done"] == 256, events
+    assert events[-1]["env_steps_resumed_from"] == 256
+    assert PPO.load(work / "state_teacher.zip", device="cpu").num_timesteps == 512
+    # the statistics went on from the saved ones (a fresh VecNormalize would have seen 256 steps, not 512)
+    assert not np.allclose(first.obs_norm["mean"], again.obs_norm["mean"])
+    saved = json.loads((work / "state_teacher_obs_norm.json").read_text())
+    np.testing.assert_allclose(saved["mean"], again.obs_norm["mean"])

@@ -25,7 +25,9 @@ Hours per seed on 2 cores; it works, but the shipped teachers come from the stag
 Resumable: every finished stage/round is saved under ``<out>.work/`` (state teacher; after each round
 the student, optimiser, random stream and that round's labelled frames; a JSON log); a rerun with
 the same arguments continues after the last finished step on the whole aggregate, as if never
-stopped (tested). The result is written with
+stopped (tested). The state PPO (1e6 steps for LunarLander: tens of minutes) also saves itself every
+``STATE_SAVE_EVERY`` env steps and continues from there (its envs start new episodes; its wall time
+then counts the continued part only). The result is written with
 :func:`vkd_policy.policy.save_teacher` (frozen encoder + teacher head), atomically.
 """
 from __future__ import annotations
@@ -88,6 +90,8 @@ def state_id(env: str) -> str:
 
 #: ``vkd teacher --state-steps N``: the state PPO's env steps for this run (None: the table's)
 STATE_STEPS: int | None = None
+#: the state PPO saves itself this often (env steps) into the work dir, for an interrupted run to continue
+STATE_SAVE_EVERY = 50_000
 
 
 def state_ppo(env: str) -> dict:
@@ -121,9 +125,10 @@ def pixel_env_maker(env: str):
     return lambda: vkd_env.make(env)
 
 
-def tqdm_callback(total: int, desc: str, save_to: Path | None = None, save_every: int = 0):
+def tqdm_callback(total: int, desc: str, save_to: Path | None = None, save_every: int = 0, before_save=None):
     """An SB3 callback showing a tqdm bar of env steps (SB3's own bar needs rich as well), and
-    saving the model to ``save_to`` (atomically) every ``save_every`` steps, for resuming."""
+    saving the model to ``save_to`` (atomically) every ``save_every`` steps, for resuming;
+    ``before_save(model)`` first saves what the model needs besides itself (its VecNormalize)."""
     from stable_baselines3.common.callbacks import BaseCallback
     from tqdm import tqdm
 
@@ -133,6 +138,8 @@ def tqdm_callback(total: int, desc: str, save_to: Path | None = None, save_every
             self.saved_at = self.num_timesteps
 
         def _save(self):
+            if before_save is not None:
+                before_save(self.model)
             tmp = save_to.with_name(save_to.stem + ".tmp.zip")
             self.model.save(tmp)
             tmp.replace(save_to)
@@ -196,12 +203,35 @@ def state_teacher(env: str, seed: int, work: Path, log: Log) -> StateTeacher:
         log("state_teacher", status="resumed", path=str(path))
         obs_norm = {k: np.asarray(v) for k, v in json.loads(norm_path.read_text()).items()} if cfg["normalize"] else None
         return StateTeacher(PPO.load(path, device="cpu"), obs_norm)
+    # saved every STATE_SAVE_EVERY steps (the model last: it marks the pair complete), so an interrupted
+    # run continues from there; not bit-exact: the resumed envs start new episodes
+    partial, partial_norm = work / "state_teacher.partial.zip", work / "state_teacher.partial_vecnormalize.pkl"
+    resumed = partial.is_file() and (partial_norm.is_file() or not cfg["normalize"])
+    done = 0
+    if resumed:
+        done = int(PPO.load(partial, device="cpu").num_timesteps)
     venv = make_vec_env(state_id(env), n_envs=cfg["n_envs"], seed=seed)
     if cfg["normalize"]:
-        venv = VecNormalize(venv, norm_obs=True, norm_reward=True, gamma=cfg["kwargs"]["gamma"])
-    model = PPO("MlpPolicy", venv, seed=seed, device="cpu", verbose=0, **cfg["kwargs"])
+        venv = (VecNormalize.load(str(partial_norm), venv) if resumed
+                else VecNormalize(venv, norm_obs=True, norm_reward=True, gamma=cfg["kwargs"]["gamma"]))
+    if resumed:
+        model = PPO.load(partial, env=venv, device="cpu")
+        # load() reseeds the envs and random streams with the run's first seed: the continued run
+        # would replay the episodes it started with (seen: VecNormalize statistics equal to 1e-7)
+        model.set_random_seed(seed + done)
+        log("state_teacher", status="resumed", env_steps_done=done, path=str(partial))
+    else:
+        model = PPO("MlpPolicy", venv, seed=seed, device="cpu", verbose=0, **cfg["kwargs"])
+
+    def save_norm(model) -> None:
+        if cfg["normalize"]:
+            tmp = partial_norm.with_suffix(".tmp")
+            model.get_env().save(str(tmp))
+            tmp.replace(partial_norm)
+
     start = time.perf_counter()
-    model.learn(cfg["steps"], callback=tqdm_callback(cfg["steps"], "state teacher (PPO)"))
+    model.learn(max(0, cfg["steps"] - done), reset_num_timesteps=False,
+                callback=tqdm_callback(cfg["steps"], "state teacher (PPO)", partial, STATE_SAVE_EVERY, save_norm))
     obs_norm = None
     if cfg["normalize"]:
         obs_norm = {"mean": venv.obs_rms.mean, "var": venv.obs_rms.var, "epsilon": np.asarray(venv.epsilon),
@@ -210,7 +240,8 @@ def state_teacher(env: str, seed: int, work: Path, log: Log) -> StateTeacher:
         tmp.write_text(json.dumps({k: np.asarray(v).tolist() for k, v in obs_norm.items()}))
         tmp.replace(norm_path)
     model.save(path)  # last: a state_teacher.zip means the teacher (and its statistics) are complete
-    log("state_teacher", status="trained", env_steps=cfg["steps"], wall_s=round(time.perf_counter() - start, 1))
+    log("state_teacher", status="trained", env_steps=cfg["steps"], env_steps_resumed_from=done,
+        wall_s=round(time.perf_counter() - start, 1))
     return StateTeacher(model, obs_norm)
 
 

@@ -10,11 +10,14 @@ import torch
 from vkd_policy import make_head, count_parameters
 from vkd_policy.heads import make_qnode
 
-TABLE3 = {2: [32962, 9426, 4810, 4154, 56], 3: [33027, 9491, 4875, 4163, 66]}
+# Table 3's counts (A = 2 CartPole, A = 3 Acrobot) and the same layout for LunarLander's A = 4: each
+# action adds one output row, 64 + 1 on the classical heads (their last hidden layer is 64 wide),
+# 8 + 1 on Angle (8 qubits read out) and 9 + 1 on Amplitude (9 qubits)
+TABLE3 = {2: [32962, 9426, 4810, 4154, 56], 3: [33027, 9491, 4875, 4163, 66], 4: [33092, 9556, 4940, 4172, 76]}
 NAMES = ["d512", "d16", "d8", "angle", "amplitude"]
 
 
-@pytest.mark.parametrize("n_actions", [2, 3])
+@pytest.mark.parametrize("n_actions", [2, 3, 4])
 def test_trainable_parameters_equal_table3(n_actions):
     assert [count_parameters(make_head(n, n_actions)) for n in NAMES] == TABLE3[n_actions]
 

@@ -124,28 +124,60 @@ def test_the_direct_route_trains_from_pixels_on_both_envs_and_exports_loadable_t
     assert [e["env_steps"] for e in events if e["event"] == "direct" and "env_steps" in e] == [1024, 2048]
 
 
+def _tiny_acrobot_ppo(monkeypatch, steps: int) -> None:
+    from vkd_train.learn import teacher as t
+
+    monkeypatch.setitem(t.STATE_PPO, "acrobot", dict(n_envs=2, steps=steps, normalize=True,
+                                                      kwargs=dict(n_steps=64, batch_size=64, n_epochs=1, gamma=0.99)))
+    monkeypatch.setattr(t, "STATE_SAVE_EVERY", 128)
+
+
 def test_an_interrupted_state_ppo_continues_from_its_last_save_with_its_vecnormalize(tmp_path, monkeypatch):
-    """The state PPO saves itself (and its VecNormalize) every STATE_SAVE_EVERY steps; a rerun after an
-    interruption loads that save and trains only the steps still to come."""
+    """The state PPO saves itself (and its VecNormalize statistics) every STATE_SAVE_EVERY steps; a rerun
+    after an interruption loads that save and trains only the steps still to come."""
     from stable_baselines3 import PPO
 
     from vkd_train.learn import teacher as t
 
-    monkeypatch.setitem(t.STATE_PPO, "acrobot", dict(n_envs=2, steps=256, normalize=True,
-                                                      kwargs=dict(n_steps=64, batch_size=64, n_epochs=1, gamma=0.99)))
-    monkeypatch.setattr(t, "STATE_SAVE_EVERY", 128)
+    _tiny_acrobot_ppo(monkeypatch, 256)
     work = tmp_path / "work"
     first = t.state_teacher("acrobot", 0, work, Log(work / "log.jsonl"))
-    assert (work / "state_teacher.partial.zip").is_file() and (work / "state_teacher.partial_vecnormalize.pkl").is_file()
+    marker = json.loads((work / "state_teacher.partial.json").read_text())
+    assert marker["num_timesteps"] == 256 and marker["vecnormalize"]["obs_count"] > 256
     (work / "state_teacher.zip").unlink()  # as if stopped after the last periodic save
     monkeypatch.setitem(t.STATE_PPO, "acrobot", {**t.STATE_PPO["acrobot"], "steps": 512})
     again = t.state_teacher("acrobot", 0, work, Log(work / "log.jsonl"))
     events = [json.loads(line) for line in open(work / "log.jsonl")]
     resumed = [e for e in events if e.get("status") == "resumed"]
     assert resumed and resumed[-1]["env_steps_done"] == 256, events
-    assert events[-1]["env_steps_resumed_from"] == 256
+    assert events[-1]["env_steps_resumed_from"] == 256 and events[-1]["wall_s"] >= marker["wall_s"]
     assert PPO.load(work / "state_teacher.zip", device="cpu").num_timesteps == 512
-    # the statistics went on from the saved ones (a fresh VecNormalize would have seen 256 steps, not 512)
+    # the statistics went on from the saved ones: their count is the whole run's (a fresh VecNormalize: ~258)
+    rms = again.model.get_env().obs_rms
+    assert rms.count > 500, rms.count
+    # and the resumed steps are new episodes (not a replay of the first ones: that leaves the mean unmoved)
     assert not np.allclose(first.obs_norm["mean"], again.obs_norm["mean"])
     saved = json.loads((work / "state_teacher_obs_norm.json").read_text())
     np.testing.assert_allclose(saved["mean"], again.obs_norm["mean"])
+
+
+def test_a_damaged_or_cut_state_ppo_save_is_refused_or_started_over(tmp_path, monkeypatch):
+    from vkd_env.errors import VkdError
+    from vkd_train.learn import teacher as t
+
+    _tiny_acrobot_ppo(monkeypatch, 256)
+    work = tmp_path / "work"
+    t.state_teacher("acrobot", 0, work, Log(work / "log.jsonl"))
+    (work / "state_teacher.zip").unlink()
+    good = (work / "state_teacher.partial.zip").read_bytes()
+    (work / "state_teacher.partial.zip").write_bytes(good[: len(good) // 2])  # a truncated zip
+    with pytest.raises(VkdError, match="damaged") as refused:
+        t.state_teacher("acrobot", 0, work, Log(work / "log.jsonl"))
+    assert "remove" in refused.value.fix
+    (work / "state_teacher.partial.zip").write_bytes(good)
+    marker = json.loads((work / "state_teacher.partial.json").read_text())
+    (work / "state_teacher.partial.json").write_text(json.dumps({**marker, "num_timesteps": 128}))  # cut between files
+    t.state_teacher("acrobot", 0, work, Log(work / "log.jsonl"))
+    events = [json.loads(line) for line in open(work / "log.jsonl")]
+    assert events[-2]["status"] == "warning" and "starts over" in events[-2]["message"]
+    assert events[-1]["env_steps_resumed_from"] == 0

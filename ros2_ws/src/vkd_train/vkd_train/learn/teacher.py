@@ -125,10 +125,11 @@ def pixel_env_maker(env: str):
     return lambda: vkd_env.make(env)
 
 
-def tqdm_callback(total: int, desc: str, save_to: Path | None = None, save_every: int = 0, before_save=None):
+def tqdm_callback(total: int, desc: str, save_to: Path | None = None, save_every: int = 0, after_save=None):
     """An SB3 callback showing a tqdm bar of env steps (SB3's own bar needs rich as well), and
-    saving the model to ``save_to`` (atomically) every ``save_every`` steps, for resuming;
-    ``before_save(model)`` first saves what the model needs besides itself (its VecNormalize)."""
+    saving the model to ``save_to`` (atomically) once ``save_every`` steps have passed, at the start of a
+    rollout (after the last one's update: a save never holds steps it has not learned from), and at the
+    end, for resuming; ``after_save(model)`` then saves what the model needs besides itself."""
     from stable_baselines3.common.callbacks import BaseCallback
     from tqdm import tqdm
 
@@ -138,18 +139,20 @@ def tqdm_callback(total: int, desc: str, save_to: Path | None = None, save_every
             self.saved_at = self.num_timesteps
 
         def _save(self):
-            if before_save is not None:
-                before_save(self.model)
             tmp = save_to.with_name(save_to.stem + ".tmp.zip")
             self.model.save(tmp)
             tmp.replace(save_to)
+            if after_save is not None:
+                after_save(self.model)
             self.saved_at = self.num_timesteps
+
+        def _on_rollout_start(self):
+            if save_to is not None and save_every and self.num_timesteps - self.saved_at >= save_every:
+                self._save()
 
         def _on_step(self):
             self.bar.n = min(self.num_timesteps, total)
             self.bar.refresh() if self.n_calls % 64 == 0 else None
-            if save_to is not None and save_every and self.num_timesteps - self.saved_at >= save_every:
-                self._save()
             return True
 
         def _on_training_end(self):
@@ -203,18 +206,16 @@ def state_teacher(env: str, seed: int, work: Path, log: Log) -> StateTeacher:
         log("state_teacher", status="resumed", path=str(path))
         obs_norm = {k: np.asarray(v) for k, v in json.loads(norm_path.read_text()).items()} if cfg["normalize"] else None
         return StateTeacher(PPO.load(path, device="cpu"), obs_norm)
-    # saved every STATE_SAVE_EVERY steps (the model last: it marks the pair complete), so an interrupted
-    # run continues from there; not bit-exact: the resumed envs start new episodes
-    partial, partial_norm = work / "state_teacher.partial.zip", work / "state_teacher.partial_vecnormalize.pkl"
-    resumed = partial.is_file() and (partial_norm.is_file() or not cfg["normalize"])
-    done = 0
-    if resumed:
-        done = int(PPO.load(partial, device="cpu").num_timesteps)
+    # saved every STATE_SAVE_EVERY steps, so an interrupted run continues from there (not bit-exact: the
+    # resumed envs start new episodes); the model, then a JSON that names its step count and holds the
+    # VecNormalize statistics and the wall time so far: the JSON marks the pair complete
+    partial, marker = work / "state_teacher.partial.zip", work / "state_teacher.partial.json"
     venv = make_vec_env(state_id(env), n_envs=cfg["n_envs"], seed=seed)
     if cfg["normalize"]:
-        venv = (VecNormalize.load(str(partial_norm), venv) if resumed
-                else VecNormalize(venv, norm_obs=True, norm_reward=True, gamma=cfg["kwargs"]["gamma"]))
-    if resumed:
+        venv = VecNormalize(venv, norm_obs=True, norm_reward=True, gamma=cfg["kwargs"]["gamma"])
+    saved = _load_partial(partial, marker, venv, cfg, log)
+    done, wall_before = (saved["num_timesteps"], saved["wall_s"]) if saved else (0, 0.0)
+    if saved:
         model = PPO.load(partial, env=venv, device="cpu")
         # load() reseeds the envs and random streams with the run's first seed: the continued run
         # would replay the episodes it started with (seen: VecNormalize statistics equal to 1e-7)
@@ -222,16 +223,21 @@ def state_teacher(env: str, seed: int, work: Path, log: Log) -> StateTeacher:
         log("state_teacher", status="resumed", env_steps_done=done, path=str(partial))
     else:
         model = PPO("MlpPolicy", venv, seed=seed, device="cpu", verbose=0, **cfg["kwargs"])
-
-    def save_norm(model) -> None:
-        if cfg["normalize"]:
-            tmp = partial_norm.with_suffix(".tmp")
-            model.get_env().save(str(tmp))
-            tmp.replace(partial_norm)
-
     start = time.perf_counter()
+
+    def save_marker(model) -> None:
+        stats = None
+        if cfg["normalize"]:
+            v = model.get_env()
+            stats = {f"{name}_{k}": np.asarray(getattr(getattr(v, f"{name}_rms"), k)).tolist()
+                     for name in ("obs", "ret") for k in ("mean", "var", "count")}
+        tmp = marker.with_suffix(".tmp")
+        tmp.write_text(json.dumps({"num_timesteps": int(model.num_timesteps), "vecnormalize": stats,
+                                   "wall_s": round(wall_before + time.perf_counter() - start, 1)}))
+        tmp.replace(marker)
+
     model.learn(max(0, cfg["steps"] - done), reset_num_timesteps=False,
-                callback=tqdm_callback(cfg["steps"], "state teacher (PPO)", partial, STATE_SAVE_EVERY, save_norm))
+                callback=tqdm_callback(cfg["steps"], "state teacher (PPO)", partial, STATE_SAVE_EVERY, save_marker))
     obs_norm = None
     if cfg["normalize"]:
         obs_norm = {"mean": venv.obs_rms.mean, "var": venv.obs_rms.var, "epsilon": np.asarray(venv.epsilon),
@@ -241,8 +247,40 @@ def state_teacher(env: str, seed: int, work: Path, log: Log) -> StateTeacher:
         tmp.replace(norm_path)
     model.save(path)  # last: a state_teacher.zip means the teacher (and its statistics) are complete
     log("state_teacher", status="trained", env_steps=cfg["steps"], env_steps_resumed_from=done,
-        wall_s=round(time.perf_counter() - start, 1))
+        wall_s=round(wall_before + time.perf_counter() - start, 1))
     return StateTeacher(model, obs_norm)
+
+
+def _load_partial(partial: Path, marker: Path, venv, cfg: dict, log: Log) -> dict | None:
+    """The periodic save of an interrupted state PPO (its JSON marker; ``venv``'s VecNormalize set from
+    it), or None to start over: no save, or a save cut between its two files (the model newer than its
+    marker, logged). A damaged file is refused, naming it."""
+    from stable_baselines3 import PPO
+
+    if not (partial.is_file() and marker.is_file()):
+        return None
+    try:
+        saved = json.loads(marker.read_text())
+        steps = int(PPO.load(partial, device="cpu").num_timesteps)
+        stats = saved["vecnormalize"]
+        if cfg["normalize"]:
+            for name in ("obs", "ret"):
+                rms = getattr(venv, f"{name}_rms")
+                mean, var = (np.asarray(stats[f"{name}_{k}"], np.float64) for k in ("mean", "var"))
+                if mean.shape != rms.mean.shape or var.shape != rms.var.shape:
+                    raise ValueError(f"{name} statistics of shape {mean.shape}, not {rms.mean.shape}")
+                rms.mean, rms.var, rms.count = mean, var, float(stats[f"{name}_count"])
+        wanted = int(saved["num_timesteps"])
+        saved["wall_s"] = float(saved.get("wall_s", 0.0))
+    except Exception as error:  # a truncated zip, bad JSON, missing keys, wrong shapes
+        raise VkdError(f"the state PPO's periodic save in {partial.parent} is damaged ({type(error).__name__}: {error})",
+                       f"remove {partial} and {marker} to train the state teacher from the start") from None
+    if steps != wanted:
+        log("state_teacher", status="warning", message=f"the last periodic save was cut between its files (model at "
+            f"{steps} steps, statistics at {wanted}): the state PPO starts over")
+        return None
+    saved["num_timesteps"] = steps
+    return saved
 
 
 def state_logits(teacher, states: np.ndarray) -> np.ndarray:

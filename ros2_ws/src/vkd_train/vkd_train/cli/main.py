@@ -66,6 +66,18 @@ def _namespace(p: argparse.ArgumentParser) -> None:
                    help="ROS namespace of the nodes it starts (e.g. /robot1: topics /robot1/vkd/...; default /)")
 
 
+def _readout(p: argparse.ArgumentParser) -> None:
+    """The VQC heads' read-out, as head_node's parameters of the same names (vkd_policy.readout)."""
+    p.add_argument("--shots", type=COUNT, default=0,
+                   help="VQC heads: each <Z> from this many joint shots per frame, drawn from a generator seeded --seed "
+                        "(default 0: exact)")
+    p.add_argument("--noise", default="", metavar="SPEC",
+                   help="VQC heads: noise model KEY=VALUE,... of depol, depol2, amp, phase, readout (default: none)")
+    p.add_argument("--device-model", default="", metavar="NAME",
+                   help="VQC heads: an IBM fake backend's calibration as an effective noise model, e.g. FakeTorino "
+                        "(default: none)")
+
+
 def _seed(p: argparse.ArgumentParser, default: int = 0) -> None:
     p.add_argument("--seed", type=COUNT, default=default, help=f"random seed (default {default})")
 
@@ -114,6 +126,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--policy", required=True, help="a teacher or head checkpoint (a head is composed with its teacher)")
     p.add_argument("--env", type=_env, required=True, metavar="ENV", help=f"pixel environment: {ANY_ENV}")
     p.add_argument("--episodes", type=POSITIVE_INT, default=100, help="episodes; episode k is seeded SEED + k (default 100)")
+    p.add_argument("--threads", type=POSITIVE_INT, default=1,
+                   help="torch CPU threads (default 1: batches of 16 frames gain little from more, and beside other "
+                        "work torch's default of one per core stalls: 5.5x slower measured on 2 busy cores)")
+    _readout(p)
     _seed(p)
     _json(p)
     p.set_defaults(func=_target("vkd_train.learn.evaluation:run"))
@@ -330,6 +346,16 @@ def build_parser() -> argparse.ArgumentParser:
     _seed(q)
     _json(q)
     q.set_defaults(func=_target("vkd_train.bench.finetune:run"))
+    q = bench.add_parser("readout", help="a VQC head's evaluation with finite shots against the exact one, side by side")
+    q.add_argument("--env", type=_env, default="cartpole", metavar="ENV", help=f"pixel environment (default cartpole): {ANY_ENV}")
+    q.add_argument("--heads", nargs="+", choices=("angle", "amplitude"), default=["angle", "amplitude"],
+                   help="shipped VQC heads to evaluate (default angle amplitude)")
+    q.add_argument("--episodes", type=POSITIVE_INT, default=100, help="episodes per evaluation (default 100)")
+    q.add_argument("--shots", type=POSITIVE_INT, default=1024, help="shots per <Z> read-out (default 1024)")
+    q.add_argument("--repeats", type=POSITIVE_INT, default=1, help="timed evaluations per side, best kept (default 1)")
+    _seed(q)
+    _json(q)
+    q.set_defaults(func=_target("vkd_train.bench.readout:run"))
     q = bench.add_parser("noise", help="VQC heads with shots and noise: fused vs PennyLane default.mixed and default.qubit(shots)")
     q.add_argument("--samples", type=POSITIVE_INT, default=1,
                    help="samples per head on default.mixed (seconds each; default 1); default.qubit with shots runs 10x as many")

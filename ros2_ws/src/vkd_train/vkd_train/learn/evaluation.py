@@ -122,15 +122,25 @@ def run(args: argparse.Namespace) -> int:
     from vkd_env.envs import spec
     from vkd_policy import load_policy
 
+    from vkd_policy.readout import check_readout, configure_readout
+
     task = spec(args.env)  # an unknown id, no rgb_array render, continuous actions: refused here
+    shots, noise, device_model = (getattr(args, k, d) for k, d in (("shots", 0), ("noise", ""), ("device_model", "")))
+    check_readout(shots, noise, device_model)  # a bad read-out: refused before the checkpoint is even read
+    import torch
+
+    torch.set_num_threads(getattr(args, "threads", 1))
     policy = load_policy(args.policy, expect_actions=task.n_actions)
     check_env_id(policy, task.id, args.policy, args.env)
+    # as head_node answers with the same parameters: the shots drawn from a generator seeded --seed
+    readout = configure_readout(policy.head, shots, noise, device_model, args.seed)
     result = evaluate(policy_act(policy), args.env, args.episodes, args.seed, progress=not args.json)
     result["policy"] = str(args.policy)
+    result["readout"] = readout
     if args.json:
         print(json.dumps(result, indent=2))
     else:
         print(f"{args.policy} on {task.id}: {result['mean']:.1f} ± {result['std']:.1f} over "
               f"{args.episodes} episodes (seeds {args.seed}..{args.seed + args.episodes - 1}), "
-              f"{result['steps_per_s']:.0f} env steps/s")
+              f"{result['steps_per_s']:.0f} env steps/s; read-out: {readout}")
     return 0

@@ -54,9 +54,19 @@ class ToyBare(toyenv.ToyReach):
         return ["ONLY"]
 
 
+class ToyForever(toyenv.ToyReach):
+    """ToyReach that never ends an episode, registered without a time limit."""
+
+    def step(self, action):
+        obs, reward, _, _, info = super().step(action)
+        return obs, reward, False, False, info
+
+
 for _id, _cls in (("vkdtest/ToyTimed-v0", ToyTimed), ("vkdtest/ToyBare-v0", ToyBare)):
     if _id not in gym.registry:
         gym.register(id=_id, entry_point=_cls, max_episode_steps=40)
+if "vkdtest/ToyForever-v0" not in gym.registry:
+    gym.register(id="vkdtest/ToyForever-v0", entry_point=ToyForever)  # no max_episode_steps
 
 
 # ----------------------------------------------------------------------------- the tables, moved into envs.py
@@ -265,3 +275,36 @@ def test_the_shipped_model_lookups_say_what_is_missing(empty_home, monkeypatch):
     monkeypatch.delenv("VKD_HOME")
     assert paths.shipped_teacher("cartpole") == ROOT / "models" / "teachers" / "cartpole_seed0.pt"
     assert paths.shipped_head("acrobot", "angle") == ROOT / "models" / "heads" / "acrobot_seed0_angle.pt"
+
+
+def test_shipped_model_files_are_named_by_one_tag_whatever_the_env_is_called(monkeypatch, tmp_path):
+    """A builtin named by its vkd id finds the same files as by its short name; a gymnasium id with ``/`` or
+    ``:`` stays one file name in models/teachers (review: ``vkd bench loop --env vkd/CartPolePixels-v0``
+    looked for models/teachers/vkd/CartPolePixels-v0_seed0.pt and told the user to train a teacher)."""
+    from vkd_policy import paths
+
+    monkeypatch.setenv("VKD_HOME", str(tmp_path))
+    assert paths.default_teacher_path("vkd/CartPolePixels-v0") == paths.default_teacher_path("cartpole") \
+        == tmp_path / "models/teachers/cartpole_seed0.pt"
+    assert paths.default_head_path("vkd/AcrobotPixels-v0", "angle", 2) == tmp_path / "models/heads/acrobot_seed2_angle.pt"
+    assert paths.default_teacher_path("LunarLander-v3", 4).name == "LunarLander-v3_seed4.pt"
+    assert paths.default_teacher_path("ALE/Pong-v5").parent == tmp_path / "models/teachers"
+    assert paths.default_head_path("toyenv:ToyReach-v0", "d8").name == "toyenv_ToyReach-v0_seed0_d8.pt"
+    monkeypatch.delenv("VKD_HOME")
+    assert paths.shipped_teacher("vkd/CartPolePixels-v0").is_file()  # the shipped one, found by its id
+
+
+def test_an_env_without_a_time_limit_is_cut_at_no_limit_steps_everywhere_vkd_steps_it(tmp_path, monkeypatch):
+    """Evaluation, trace and video stop an endless episode after NO_LIMIT_STEPS (review: vkd video ran forever)."""
+    from vkd_policy import load_policy
+    from vkd_train.learn import video
+    from vkd_train.learn.evaluation import evaluate, trace
+
+    monkeypatch.setattr(envs, "NO_LIMIT_STEPS", 7)
+    forever = "vkdtest/ToyForever-v0"
+    teacher = _toy_teacher(tmp_path / "toy.pt")
+    policy = load_policy(teacher)
+    assert evaluate(policy.act, forever, episodes=2, seed=0)["lengths"] == [7, 7]
+    assert [s["t"] for s in trace(policy, forever, 1)] == list(range(7))
+    wrote = video.policy_video(policy, forever, 1, tmp_path / "forever.avi")
+    assert [s["t"] for s in wrote["steps"]] == list(range(7)), wrote.get("steps", wrote)

@@ -338,7 +338,9 @@ class EnvNode(ManagedNode):
         step_stamp = self.pending
         self._applied = step_stamp
         obs, reward, terminated, truncated, _ = self.env.step(action)
-        truncated = truncated or (self.builtin is not None and self.t + 1 >= MAX_STEPS)  # a gymnasium id: its own limit
+        # a builtin: MAX_STEPS; a gymnasium id: its own limit, else NO_LIMIT_STEPS (as evaluate and trace cut it)
+        limit = MAX_STEPS if self.builtin is not None else self.env.step_limit
+        truncated = truncated or self.t + 1 >= limit
         tr = JointState(name=TRANSITION_FIELDS,
                         position=[float(reward), float(terminated), float(truncated), float(self.episode), float(self.t)],
                         velocity=[float(action)])  # the action applied: a monitor needs no second topic

@@ -46,6 +46,9 @@ _LABELS = {"cartpole": "CartPole Pixels", "acrobot": "Acrobot Pixels"}  # label(
 # action_names(): what CartPole-v1's and Acrobot-v1's actions do (gymnasium's docs of the two classes)
 _ACTION_NAMES = {"cartpole": ("push left", "push right"), "acrobot": ("torque -1", "torque 0", "torque +1")}
 MAX_STEPS = 500
+#: a gymnasium id without a time limit is cut after this many steps wherever vkd steps it (an evaluation,
+#: a video, a trace), so none runs forever; its own time limit, where it has one, is the one
+NO_LIMIT_STEPS = 10_000
 #: render_fps() of an env whose metadata has no usable ``render_fps``; also control_rate_hz()'s last resort
 DEFAULT_FPS = 30.0
 GENERIC_ID = "vkd/Pixels-v0"  # any gymnasium id with rgb_array render and Discrete actions: GymPixelEnv
@@ -240,6 +243,7 @@ class GymPixelEnv(gym.Env):
                                       dtype=np.float32) if flat else None
         self.metadata = {**type(self).metadata, "render_fps": render_fps(self)}
         self.max_episode_steps = self.base.spec.max_episode_steps if self.base.spec is not None else None
+        self.step_limit = self.max_episode_steps or NO_LIMIT_STEPS  # where vkd's own loops stop an episode
         self.reward_threshold = _threshold(wrapped_spec.reward_threshold)
         self.stack = FrameStack(self.contract)
         self.last_rgb: np.ndarray | None = None  # the wrapped env's RGB render behind the newest frame

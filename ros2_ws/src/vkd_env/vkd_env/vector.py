@@ -57,9 +57,7 @@ class GymBatch:
     :class:`PixelBatch`'s interface: explicit seeded resets, ``obs`` [K, 4, 84, 84], ``states``. Each slot
     renders through the wrapped env's own ``render()`` (the contract's frame), one after another; the
     time limit is the wrapped env's (``truncated``), and an id without one is cut after
-    ``NO_LIMIT_STEPS`` steps (so an evaluation always ends)."""
-
-    NO_LIMIT_STEPS = 10_000
+    :data:`vkd_env.envs.NO_LIMIT_STEPS` steps (so an evaluation always ends)."""
 
     def __init__(self, env: str, n: int, **env_kwargs):
         from vkd_env.envs import GymPixelEnv
@@ -71,7 +69,7 @@ class GymBatch:
         self.t = np.zeros(n, dtype=np.int64)
         self.n_actions = self.envs[0].n_actions
         self._state: list = [None] * n
-        self.limit = self.envs[0].max_episode_steps or self.NO_LIMIT_STEPS
+        self.limit = self.envs[0].step_limit
 
     def states(self, idx) -> np.ndarray:
         """The wrapped envs' last observations (a flat Box state), as float64 rows."""

@@ -142,7 +142,7 @@ def head_checkpoint_candidates(cfg: dict) -> list[Path]:
         return [Path(cfg["head_checkpoint"])]
     if cfg.get("heads_dir"):
         folder = Path(cfg["heads_dir"]).expanduser()
-        return [folder / f"{env}_seed0_{head}.pt", folder / head / "best.pt"]
+        return [folder / paths.default_head_path(env, head).name, folder / head / "best.pt"]
     return [paths.default_head_path(env, head)]
 
 

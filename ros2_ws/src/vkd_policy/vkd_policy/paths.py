@@ -26,14 +26,24 @@ def models_dir() -> Path:
     return repo_root() / "models"
 
 
+def model_tag(env: str) -> str:
+    """The env part of a shipped model's file name: a builtin's short name whether given by name or vkd id
+    (``vkd/CartPolePixels-v0`` -> ``cartpole``), else the gymnasium id with ``/`` and ``:`` made ``_``
+    (``LunarLander-v3``; ``ALE/Pong-v5`` -> ``ALE_Pong-v5``), one file name in one folder."""
+    from vkd_env.envs import _builtin
+
+    name = _builtin(env)
+    return name if name is not None else str(env).replace("/", "_").replace(":", "_")
+
+
 def default_teacher_path(env: str, seed: int = 0) -> Path:
-    """The shipped teacher checkpoint for ``env`` (``models/teachers/<env>_seed<N>.pt``)."""
-    return models_dir() / "teachers" / f"{env}_seed{seed}.pt"
+    """The shipped teacher checkpoint for ``env`` (``models/teachers/<tag>_seed<N>.pt``, :func:`model_tag`)."""
+    return models_dir() / "teachers" / f"{model_tag(env)}_seed{seed}.pt"
 
 
 def default_head_path(env: str, head: str, seed: int = 0) -> Path:
-    """The shipped distilled head for ``env`` (``models/heads/<env>_seed<N>_<head>.pt``)."""
-    return models_dir() / "heads" / f"{env}_seed{seed}_{head}.pt"
+    """The shipped distilled head for ``env`` (``models/heads/<tag>_seed<N>_<head>.pt``, :func:`model_tag`)."""
+    return models_dir() / "heads" / f"{model_tag(env)}_seed{seed}_{head}.pt"
 
 
 def shipped_teacher(env: str, seed: int = 0) -> Path:

@@ -87,7 +87,7 @@ def trace(policy, env: str, episodes: int, seed: int = 0, first: int = 0, render
 
     name = _builtin(env)
     pixel_env = PixelEnv(name, renderer=renderer) if name is not None else GymPixelEnv(env)
-    limit = MAX_STEPS if name is not None else float("inf")  # a gymnasium id truncates by its own time limit
+    limit = MAX_STEPS if name is not None else pixel_env.step_limit  # its own time limit, else NO_LIMIT_STEPS
     steps = []
     for episode in range(first, first + episodes):
         obs, _ = pixel_env.reset(seed=seed + episode)

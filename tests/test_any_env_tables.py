@@ -308,3 +308,17 @@ def test_an_env_without_a_time_limit_is_cut_at_no_limit_steps_everywhere_vkd_ste
     assert [s["t"] for s in trace(policy, forever, 1)] == list(range(7))
     wrote = video.policy_video(policy, forever, 1, tmp_path / "forever.avi")
     assert [s["t"] for s in wrote["steps"]] == list(range(7)), wrote.get("steps", wrote)
+
+
+@pytest.mark.parametrize("env_id,message", [
+    (":Foo-v0", "is not 'module:Name-v0'"), (":", "is not 'module:Name-v0'"), (".x:Foo-v0", "is not 'module:Name-v0'"),
+    ("vkdtest_badmod:Foo-v0", "importing module 'vkdtest_badmod' failed (RuntimeError: boom at import)"),
+    ("vkdtest_exitmod:Foo-v0", "importing module 'vkdtest_exitmod' failed (SystemExit: 3)"),
+])
+def test_a_module_prefix_that_cannot_register_anything_is_a_clear_error(env_id, message, tmp_path, monkeypatch):
+    (tmp_path / "vkdtest_badmod.py").write_text('raise RuntimeError("boom at import")\n')
+    (tmp_path / "vkdtest_exitmod.py").write_text("import sys\nsys.exit(3)\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    with pytest.raises(VkdError) as refused:
+        envs.spec(env_id)
+    assert message in str(refused.value)

@@ -124,11 +124,17 @@ def _import_module_of(env_id: str) -> str:
     module, name = env_id.split(":", 1)
     import importlib
 
+    if not module or module.startswith(".") or not name:
+        raise VkdError(f"env {env_id!r} is not 'module:Name-v0' (an absolute module name and an id)",
+                       "write e.g. 'my_package.envs:MyTask-v0', or drop the 'module:' prefix")
     try:
         importlib.import_module(module)
     except ImportError as e:
         raise VkdError(f"env {env_id!r}: module {module!r} cannot be imported ({e})",
-                       f"install the package that provides {module!r}, or drop the 'module:' prefix") from e
+                       f"install the package that provides {module!r}, or drop the 'module:' prefix") from None
+    except (Exception, SystemExit) as e:  # the module's own code failed (or exited) while importing
+        raise VkdError(f"env {env_id!r}: importing module {module!r} failed ({type(e).__name__}: {e})",
+                       f"fix {module!r} (import it in Python to see where), or drop the 'module:' prefix") from None
     return name
 
 

@@ -142,6 +142,18 @@ def test_the_report_labels_and_orders_envs_through_envs_py():
 
     rows = [{"env": e} for e in ("LunarLander-v3", "acrobot", TOY, "cartpole")]
     assert report._envs(rows) == ["cartpole", "acrobot", "LunarLander-v3", TOY]
+    t3 = report.markdown_t3([{"env": e, "head": "d8", "params": 1, "reduction": 0.0, "train_min_median": 0.0,
+                              "quantum_pct": None} for e in ("cartpole", "LunarLander-v3")])
+    assert [line.split(" | ")[0] for line in t3.splitlines()[2:]] == ["| CartPole Pixels", "| LunarLander-v3"]
+
+
+def test_vkd_demo_refuses_a_bad_teacher_before_it_makes_its_output_folder(tmp_path):
+    (tmp_path / "empty.pt").write_bytes(b"")
+    for teacher, message in ((tmp_path / "empty.pt", "not a readable torch checkpoint"),
+                             (ROOT / "models/teachers/acrobot_seed0.pt", "3 actions, the environment has 2")):
+        done = vkd("demo", "--teacher", teacher, "--out", tmp_path / "demo")
+        assert done.returncode == 2 and message in done.stderr and "Traceback" not in done.stderr, done.stderr
+        assert not (tmp_path / "demo").exists()
 
 
 def test_resources_weighs_any_env_by_its_control_rate():

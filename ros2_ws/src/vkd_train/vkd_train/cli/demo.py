@@ -59,6 +59,11 @@ def run(args: argparse.Namespace) -> int:
     if not teacher.is_file():
         raise VkdError(f"--teacher {teacher} does not exist",
                        f"pass a teacher checkpoint for {env}, or leave --teacher out for the shipped one")
+    from vkd_policy import load_policy
+    from vkd_train.learn.evaluation import check_env_id
+
+    task = spec(env)  # a damaged, foreign or wrong-env teacher: refused before the output folder is made
+    check_env_id(load_policy(teacher, expect_head="teacher", expect_actions=task.n_actions), task.id, teacher, env)
     out = Path(args.out) if args.out else Path("runs/demo") / time.strftime("%Y%m%d-%H%M%S")
     out.mkdir(parents=True, exist_ok=True)
     bag = out / "bag"

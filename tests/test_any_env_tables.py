@@ -65,6 +65,20 @@ class ToyForever(toyenv.ToyReach):
 for _id, _cls in (("vkdtest/ToyTimed-v0", ToyTimed), ("vkdtest/ToyBare-v0", ToyBare)):
     if _id not in gym.registry:
         gym.register(id=_id, entry_point=_cls, max_episode_steps=40)
+class ToyStrip(toyenv.ToyReach):
+    """ToyReach rendering a 2 x 600 strip (enlarged to fit the input panel it would be ~120 000 pixels wide)."""
+
+    def render(self):
+        return np.repeat(super().render()[:2, :, :], 10, axis=1)[:, :600]
+
+
+class ToyFast(toyenv.ToyReach):
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 1e9}
+
+
+for _id, _cls in (("vkdtest/ToyStrip-v0", ToyStrip), ("vkdtest/ToyFast-v0", ToyFast)):
+    if _id not in gym.registry:
+        gym.register(id=_id, entry_point=_cls, max_episode_steps=40)
 if "vkdtest/ToyForever-v0" not in gym.registry:
     gym.register(id="vkdtest/ToyForever-v0", entry_point=ToyForever)  # no max_episode_steps
 
@@ -334,3 +348,14 @@ def test_a_module_prefix_that_cannot_register_anything_is_a_clear_error(env_id, 
     with pytest.raises(VkdError) as refused:
         envs.spec(env_id)
     assert message in str(refused.value)
+
+
+@pytest.mark.parametrize("env_id,message", [("vkdtest/ToyStrip-v0", "renders 600x2 frames"),
+                                            ("vkdtest/ToyFast-v0", r"render_fps 1e\+09 is not a frame rate")])
+def test_vkd_video_names_the_env_when_its_render_cannot_be_drawn(env_id, message, tmp_path):
+    from vkd_policy import load_policy
+    from vkd_train.learn import video
+
+    policy = load_policy(_toy_teacher(tmp_path / "toy.pt"))
+    with pytest.raises(VkdError, match=message):
+        video.policy_video(policy, env_id, 1, tmp_path / "v.avi", max_steps=2)

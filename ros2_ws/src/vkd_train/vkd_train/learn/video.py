@@ -98,6 +98,9 @@ def input_cells(side: int, frame_shape: tuple[int, int] = (84, 84)) -> list[tupl
     return boxes
 
 
+MAX_FULL_WIDTH = 4096  # a video frame's full-size render, upscaled, is at most this wide
+
+
 def full_scale(height: int, frame_shape: tuple[int, int] = (84, 84)) -> int:
     """The smallest k for which a full frame ``height`` pixels tall, upscaled k times, leaves room for
     :func:`input_panel`'s 2x2 grid beside it (1 for the builtins' 400- and 500-pixel renders; 7 for a 64-pixel one)."""
@@ -317,7 +320,10 @@ def policy_video(policy, env: str, episodes: int, out: str | Path, seed: int = 0
     steps, returns, lengths = [], [], []
     bar = None
     try:
-        fps = render_fps(pixel_env) if fps is None else fps
+        if fps is None:
+            fps = render_fps(pixel_env)
+            if not (np.isfinite(fps) and 0 < fps <= 1000):  # the env's own metadata, not a user's --fps
+                raise VkdError(f"{env}'s render_fps {fps:g} is not a frame rate in (0, 1000]", "pass e.g. --fps 30")
         names = action_names(pixel_env)
         with VideoFile(out, fps) as video:
             if progress:
@@ -333,6 +339,10 @@ def policy_video(policy, env: str, episodes: int, out: str | Path, seed: int = 0
                     action = int(np.argmax(logits))
                     note = f"left: the env's {full.shape[1]}x{full.shape[0]} render"
                     k = full_scale(full.shape[0], obs.shape[1:])  # a small render is enlarged to fit the panel
+                    if full.shape[1] * k > MAX_FULL_WIDTH:
+                        raise VkdError(f"{env} renders {full.shape[1]}x{full.shape[0]} frames: enlarged x{k} to fit the "
+                                       f"input panel they are {full.shape[1] * k} pixels wide (at most {MAX_FULL_WIDTH})",
+                                       "vkd video draws renders at least ~100 pixels tall and not much wider than tall")
                     if k > 1:
                         full, note = upscale(full, k), f"{note} x{k}"
                     video.write(compose_frame(full, obs, t, action, logits, episode=episode, seed=seed + episode,

@@ -13,6 +13,7 @@ checkout, never with the real ``models/`` (a LunarLander teacher may appear ther
 """
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -359,3 +360,13 @@ def test_vkd_video_names_the_env_when_its_render_cannot_be_drawn(env_id, message
     policy = load_policy(_toy_teacher(tmp_path / "toy.pt"))
     with pytest.raises(VkdError, match=message):
         video.policy_video(policy, env_id, 1, tmp_path / "v.avi", max_steps=2)
+
+
+def test_bench_render_of_a_gymnasium_id_measures_the_three_ways_of_stepping_it():
+    done = vkd("bench", "render", "--env", TOY, "--frames", "60", "--json")
+    assert done.returncode == 0, done.stderr
+    r = json.loads(done.stdout)
+    assert r["env"] == TOY and r["steps"] == 60 and r["render_size"] == [64, 64]  # the toy's own 64x64 render
+    assert all(r[k] > 0 for k in ("step_per_s", "step_render_per_s", "step_contract_per_s"))
+    assert r["render_share"] == pytest.approx(1 - r["step_contract_per_s"] / r["step_per_s"])
+    refused(vkd("bench", "render", "--env", "Pendulum-v1"), "Discrete(n)")

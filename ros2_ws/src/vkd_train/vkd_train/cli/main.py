@@ -303,8 +303,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("bench", help="side-by-side speed benchmarks, with ratios")
     bench = p.add_subparsers(dest="bench_command", metavar="BENCH", required=True)
-    q = bench.add_parser("render", help="fast renderer vs gymnasium's reference render, both envs")
-    q.add_argument("--frames", type=POSITIVE_INT, default=2000, help="frames per renderer and env")
+    q = bench.add_parser("render", help="fast renderer vs gymnasium's reference render, both builtin envs; "
+                                        "or, with --env ID, where a pixel step of any gymnasium id spends its time")
+    q.add_argument("--frames", type=POSITIVE_INT, default=2000, help="frames per renderer and env (steps with --env)")
+    q.add_argument("--env", type=_env, default=None, metavar="ID",
+                   help="a gymnasium id (e.g. LunarLander-v3): step alone vs step + render() vs step + the "
+                        "observation contract (default: the builtins' fast vs reference renderers)")
     _seed(q)
     _json(q)
     q.set_defaults(func=_target("vkd_train.bench.render:run"))

@@ -44,9 +44,9 @@ def _rate(fn, states: np.ndarray) -> float:
     return len(states) / (time.perf_counter() - start)
 
 
-def measure(frames: int, seed: int) -> list[dict]:
+def measure(frames: int, seed: int, envs=("cartpole", "acrobot")) -> list[dict]:
     rows = []
-    for env in ("cartpole", "acrobot"):
+    for env in envs:
         states = trajectory_states(env, frames, seed)
         fast, ref = FastRenderer(env), ReferenceRenderer(env)
         ref_fps = _rate(ref.frames, states)
@@ -123,7 +123,7 @@ def run(args: argparse.Namespace) -> int:
               f"{r['contract_over_render_ms']:.2f} ms a step over the render)")
         print(f"rendering and the contract: {100 * r['render_share']:.0f} % of a pixel step")
         return 0
-    rows = measure(args.frames, args.seed)
+    rows = measure(args.frames, args.seed, ("cartpole", "acrobot") if env is None else (_builtin(env),))
     if args.json:
         print(json.dumps(rows, indent=2))
         return 0

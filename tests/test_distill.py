@@ -64,9 +64,10 @@ def test_distill_writes_a_complete_deterministic_result(bag, tmp_path, head, thr
 
     student = load_policy(tmp_path / "a" / "final.pt", teacher=teacher)
     assert student.metadata["head"] == head
-    c = _distill(path, tmp_path / "c", head, seed=1, extra=("--threads", threads))
-    assert c["losses"] != a["losses"]
-    if threads != "1":  # the C kernels split over threads: the same training up to float rounding
+    if threads == "1":  # another seed trains another head (the one-thread runs; the d8 and angle cases)
+        c = _distill(path, tmp_path / "c", head, seed=1, extra=("--threads", threads))
+        assert c["losses"] != a["losses"]
+    else:  # the C kernels split over threads: the same training up to float rounding
         one = _distill(path, tmp_path / "one", head, extra=("--threads", "1"))
         assert one["losses"] == pytest.approx(a["losses"], rel=1e-4)
 

@@ -417,8 +417,12 @@ def test_user_mistakes_get_ros2cli_answers_not_tracebacks(procs, tmp_path):
         (["service", "call", "/x", "std_srvs/srv/SetBool", "{dta: true}"], 1, "'dta' is not a field"),
         (["topic", "hz", "/x", "--window", "0"], 2, "expected a positive integer"),
     ]
-    for args, code, message in cases:
-        done = ros2(*args)
+    # independent queries that mostly wait out their spin times: four at a time
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(4) as pool:
+        answers = list(pool.map(lambda case: ros2(*case[0]), cases))
+    for (args, code, message), done in zip(cases, answers):
         assert (done.returncode, message in done.stderr) == (code, True), (args, done.stdout, done.stderr)
         no_traceback(done)
 

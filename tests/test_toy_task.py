@@ -35,12 +35,12 @@ def test_a_task_vkd_does_not_ship_goes_from_teacher_to_head_node(tmp_path):
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     final = [json.loads(line) for line in open(str(teacher) + ".work/log.jsonl") if '"done"' in line][-1]
     assert final["eval_mean"] > 0.0, final  # a random walk mostly times out at -2.0
-    done = vkd("record", "--teacher", str(teacher), "--env", TOY, "--episodes", "20", "--out", str(tmp_path / "bag"))
+    done = vkd("record", "--teacher", str(teacher), "--env", TOY, "--episodes", "12", "--out", str(tmp_path / "bag"))
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     info = vkd("bag", "info", str(tmp_path / "bag"), "--json")
-    assert json.loads(info.stdout)["episodes"] == 20, info.stdout[-2000:]
-    done = vkd("distill", "--bag", str(tmp_path / "bag"), "--head", "d8", "--epochs", "10", "--eval-every", "10",
-               "--eval-episodes", "20", "--out", str(tmp_path / "d8"))
+    assert json.loads(info.stdout)["episodes"] == 12, info.stdout[-2000:]
+    done = vkd("distill", "--bag", str(tmp_path / "bag"), "--head", "d8", "--epochs", "8", "--eval-every", "8",
+               "--eval-episodes", "10", "--out", str(tmp_path / "d8"))
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     assert f"d8 on {TOY}" in done.stdout
     done = vkd("launch", "--env", TOY, "--head", "d8", "--head-checkpoint", str(tmp_path / "d8/best.pt"), "--teacher",

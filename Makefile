@@ -8,7 +8,7 @@ PY     := $(VENV)/bin/python
 WS     := ros2_ws
 # pytest-xdist workers of `make test`; each takes whole test files (--dist loadfile) in the order tests/conftest.py
 # sets (longest first; --no-loadscope-reorder keeps it), each with its own ROS domain
-TEST_WORKERS ?= 2
+TEST_WORKERS ?= 3
 PKGS   := vkd_env vkd_policy vkd_train
 PKG_META := $(foreach p,$(PKGS),$(WS)/src/$(p)/package.xml $(WS)/src/$(p)/setup.py $(WS)/src/$(p)/setup.cfg)
 

@@ -21,6 +21,9 @@ from vkd_env.errors import VkdError
 from vkd_train.bags import schema as bf
 from vkd_train.bags.metadata import MCAP_LIBRARY, bag_file_name, flat_provenance, rosbag2_metadata, write_metadata_yaml
 
+IMAGE_CHUNK_BYTES = 1 << 20  # observation bytes per image chunk (mcap's default chunk size)
+
+
 class KDBagWriter:
     def __init__(self, path: str | Path, provenance: dict, block_steps: int = 64, compression: str = "zstd"):
         from mcap.writer import CompressionType, Writer
@@ -39,7 +42,10 @@ class KDBagWriter:
         self.provenance = flat_provenance(provenance)
         self.block_steps = block_steps
         kinds = {"zstd": CompressionType.ZSTD, "none": CompressionType.NONE, "lz4": CompressionType.LZ4}
-        self.writer = Writer(self.stream, compression=kinds[compression])
+        # chunks end only where flush_block ends them (a block's small parts; its images every ~1 MiB, between
+        # steps): a killed recorder's last complete chunk never holds a step's observation without its frame
+        # (seen with mcap's own 1 MiB cut: 700 observations, 699 frames after a SIGKILL and repair)
+        self.writer = Writer(self.stream, compression=kinds[compression], chunk_size=2**62)
         self.writer.start(profile="ros2", library=MCAP_LIBRARY)
         self.channels = {}
         for topic, typename in bf.TYPES.items():
@@ -78,8 +84,13 @@ class KDBagWriter:
         for topic, stamp, data in self.small:
             self._write(topic, stamp, data)
         self.writer.flush()
+        pending = 0
         for stamp, data in self.images:
-            self._write(bf.OBS, stamp, data)
+            self._write(bf.OBS, stamp, data)  # a subclass may write the step's other images with it
+            pending += len(data)
+            if pending >= IMAGE_CHUNK_BYTES:
+                self.writer.flush()
+                pending = 0
         self.writer.flush()
         self.small, self.images = [], []
         self.steps_flushed = self.steps

@@ -141,7 +141,11 @@ def test_an_interrupted_state_ppo_continues_from_its_last_save_with_its_vecnorma
 
     _tiny_acrobot_ppo(monkeypatch, 256)
     work = tmp_path / "work"
+    sb3_dirs = tmp_path / "sb3tmp"
+    sb3_dirs.mkdir()
+    monkeypatch.setattr("tempfile.tempdir", str(sb3_dirs))  # where SB3's default logger would make SB3-<date>
     first = t.state_teacher("acrobot", 0, work, Log(work / "log.jsonl"))
+    assert [p.name for p in sb3_dirs.glob("SB3-*")] == []  # vkd's quiet logger: no SB3-<date> folder left behind
     marker = json.loads((work / "state_teacher.partial.json").read_text())
     assert marker["num_timesteps"] == 256 and marker["vecnormalize"]["obs_count"] > 256
     (work / "state_teacher.zip").unlink()  # as if stopped after the last periodic save

@@ -164,6 +164,14 @@ def tqdm_callback(total: int, desc: str, save_to: Path | None = None, save_every
     return Bar()
 
 
+def quiet_logger():
+    """An SB3 logger that writes nothing: without one, every ``learn()`` makes a ``/tmp/SB3-<date>`` folder
+    (SB3's default logger with no folder given) and leaves it behind; vkd logs through :class:`Log`."""
+    from stable_baselines3.common.logger import Logger
+
+    return Logger(folder=None, output_formats=[])
+
+
 class Log:
     """Progress lines to stdout and a JSON log next to the work files."""
 
@@ -236,6 +244,7 @@ def state_teacher(env: str, seed: int, work: Path, log: Log) -> StateTeacher:
                                    "wall_s": round(wall_before + time.perf_counter() - start, 1)}))
         tmp.replace(marker)
 
+    model.set_logger(quiet_logger())
     model.learn(max(0, cfg["steps"] - done), reset_num_timesteps=False,
                 callback=tqdm_callback(cfg["steps"], "state teacher (PPO)", partial, STATE_SAVE_EVERY, save_marker))
     obs_norm = None
@@ -458,6 +467,7 @@ def finetune(env: str, seed: int, student: Student, steps: int, log: Log, work: 
     start, done_before = time.perf_counter(), int(model.num_timesteps)
     remaining = max(0, steps - done_before)
     if remaining:
+        model.set_logger(quiet_logger())
         model.learn(remaining, callback=tqdm_callback(steps, f"pixel PPO ({stage})", saved, 10_240),
                     reset_num_timesteps=False)
     tuned = Student(student.head.action_net.out_features)

@@ -49,10 +49,11 @@ def test_a_state_teacher_trained_with_vecnormalize_labels_raw_states_as_its_poli
     from stable_baselines3.common.env_util import make_vec_env
     from stable_baselines3.common.vec_env import VecNormalize
 
-    from vkd_train.learn.teacher import StateTeacher, state_logits
+    from vkd_train.learn.teacher import StateTeacher, quiet_logger, state_logits
 
     venv = VecNormalize(make_vec_env("Acrobot-v1", n_envs=2, seed=0), norm_obs=True, norm_reward=True, clip_obs=2.0)
     model = PPO("MlpPolicy", venv, seed=0, device="cpu", n_steps=64, batch_size=64, n_epochs=1)
+    model.set_logger(quiet_logger())  # no /tmp/SB3-<date> folder
     model.learn(256)  # statistics away from (0, 1), clipping active
     states = np.random.default_rng(0).normal(0, 3, size=(50, 6))
     norm = {"mean": venv.obs_rms.mean, "var": venv.obs_rms.var, "epsilon": np.asarray(venv.epsilon),

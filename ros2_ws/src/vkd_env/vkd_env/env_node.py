@@ -68,7 +68,7 @@ from rclpy.event_handler import SubscriptionEventCallbacks
 from sensor_msgs.msg import CompressedImage, Image, JointState, Joy
 from std_srvs.srv import Trigger
 
-from vkd_env.envs import MAX_STEPS, GymPixelEnv, PixelEnv, _builtin, frame_tag, spec
+from vkd_env.envs import GymPixelEnv, PixelEnv, _builtin, frame_tag, spec
 from vkd_env.errors import VkdError
 from vkd_env.images import COMPRESSIONS, frame_to_compressed, frame_to_image
 from vkd_env.spin import ManagedNode, check_parameter_names, declare_checked, linger, publish_status, run_node, serve_until_done
@@ -339,8 +339,7 @@ class EnvNode(ManagedNode):
         self._applied = step_stamp
         obs, reward, terminated, truncated, _ = self.env.step(action)
         # a builtin: MAX_STEPS; a gymnasium id: its own limit, else NO_LIMIT_STEPS (as evaluate and trace cut it)
-        limit = MAX_STEPS if self.builtin is not None else self.env.step_limit
-        truncated = truncated or self.t + 1 >= limit
+        truncated = truncated or self.t + 1 >= self.env.step_limit
         tr = JointState(name=TRANSITION_FIELDS,
                         position=[float(reward), float(terminated), float(truncated), float(self.episode), float(self.t)],
                         velocity=[float(action)])  # the action applied: a monitor needs no second topic

@@ -69,6 +69,7 @@ class PixelEnv(gym.Env):
         if env not in BASE_IDS:
             raise ValueError(f"env must be one of {', '.join(BASE_IDS)}, got {env!r}")
         self.env_name = env
+        self.step_limit = MAX_STEPS  # where vkd's own loops stop an episode (registered ids truncate here too)
         self.renderer_name = renderer
         self.render_mode = render_mode
         needs_pygame = renderer == "gymnasium" or render_mode == "rgb_array"

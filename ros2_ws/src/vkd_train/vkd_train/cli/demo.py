@@ -54,7 +54,7 @@ def run(args: argparse.Namespace) -> int:
     from vkd_train.launch.ros_eval import evaluate_over_ros
 
     env = args.env
-    spec(env)  # an unknown id, no rgb_array render, continuous actions: refused before any work
+    task = spec(env)  # an unknown id, no rgb_array render, continuous actions: refused before any work
     teacher = Path(args.teacher) if args.teacher else shipped_teacher(env, 0)
     if not teacher.is_file():
         raise VkdError(f"--teacher {teacher} does not exist",
@@ -62,7 +62,7 @@ def run(args: argparse.Namespace) -> int:
     from vkd_policy import load_policy
     from vkd_train.learn.evaluation import check_env_id
 
-    task = spec(env)  # a damaged, foreign or wrong-env teacher: refused before the output folder is made
+    # a damaged, foreign or wrong-env teacher: refused before the output folder is made
     check_env_id(load_policy(teacher, expect_head="teacher", expect_actions=task.n_actions), task.id, teacher, env)
     out = Path(args.out) if args.out else Path("runs/demo") / time.strftime("%Y%m%d-%H%M%S")
     out.mkdir(parents=True, exist_ok=True)

@@ -83,11 +83,11 @@ def trace(policy, env: str, episodes: int, seed: int = 0, first: int = 0, render
 
     The per-step reference that every other route (ROS, a bag replay) is compared with.
     """
-    from vkd_env.envs import MAX_STEPS, GymPixelEnv, PixelEnv, _builtin
+    from vkd_env.envs import GymPixelEnv, PixelEnv, _builtin
 
     name = _builtin(env)
     pixel_env = PixelEnv(name, renderer=renderer) if name is not None else GymPixelEnv(env)
-    limit = MAX_STEPS if name is not None else pixel_env.step_limit  # its own time limit, else NO_LIMIT_STEPS
+    limit = pixel_env.step_limit  # a builtin's MAX_STEPS; a gymnasium id's own limit, else NO_LIMIT_STEPS
     steps = []
     for episode in range(first, first + episodes):
         obs, _ = pixel_env.reset(seed=seed + episode)

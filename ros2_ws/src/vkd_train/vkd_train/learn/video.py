@@ -295,12 +295,11 @@ def load_checked(path: str, env: str, teacher: str | None = None):
 def _video_env(env: str):
     """The env a video steps, as :func:`vkd_train.learn.evaluation.trace` steps it, rendering ``rgb_array``,
     and its step limit (a builtin: ``MAX_STEPS``; a gymnasium id: its own time limit, else ``NO_LIMIT_STEPS``)."""
-    from vkd_env.envs import MAX_STEPS, GymPixelEnv, PixelEnv, _builtin
+    from vkd_env.envs import GymPixelEnv, PixelEnv, _builtin
 
     name = _builtin(env)
-    if name is not None:
-        return PixelEnv(name, renderer="fast", render_mode="rgb_array"), MAX_STEPS
-    pixel_env = GymPixelEnv(env, render_mode="rgb_array")
+    pixel_env = (PixelEnv(name, renderer="fast", render_mode="rgb_array") if name is not None
+                 else GymPixelEnv(env, render_mode="rgb_array"))
     return pixel_env, pixel_env.step_limit
 
 

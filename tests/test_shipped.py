@@ -91,8 +91,11 @@ def test_the_documented_command_serves_the_shipped_angle_head(procs, client, env
     head = procs.start([ROS2, "run", "vkd_policy", "head_node", "--ros-args", *head_args], env=environ)
     client.spin_until(lambda: len(client.episodes) >= n, 120, f"{n} episodes")
     assert [float(e["return"]) for e in client.episodes[:n]] == _shipped_returns(entry)[:n]
-    client.spin_until(lambda: "vkd/head_node" in client.diagnostics, 10, "the head's diagnostics")
+    # /diagnostics is 1 Hz and its counts are cumulative: the message on hand may predate the episodes
+    # (acrobot's two can end within one period), so wait for one that counts an answer for every step
+    steps = sum(int(e["length"]) for e in client.episodes[:n])
+    client.spin_until(lambda: int(client.diagnostics.get("vkd/head_node", {}).get("actions", -1)) >= steps, 10,
+                      f"the head's diagnostics counting {steps} actions")
     assert client.diagnostics["vkd/head_node"]["head"] == "angle"
-    assert int(client.diagnostics["vkd/head_node"]["actions"]) >= 1
     head.send_signal(signal.SIGINT)
     assert head.wait(timeout=20) == 0

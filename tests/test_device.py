@@ -225,6 +225,10 @@ def test_a_local_model_is_aers_density_matrix_with_the_same_channels(kind):
         model = random_local(n, seed, prep, frames)
         ours, theirs = fused_z(kind, x, w, model), aer_logical_expectations(kind, x, w, model)
         assert np.abs(ours - theirs).max() < 1e-10, (prep, frames)
+        # that was the inference shortcut (no gradients); the per-frame density matrix gives aer's numbers too
+        t, wt = torch.as_tensor(x)[None], torch.as_tensor(w)
+        p = vn.readout_populations(vn.noisy_populations(kind, t, wt, model), model)
+        assert np.abs((p @ vn.fused.z_signs(n).to(p.dtype))[0].numpy() - theirs).max() < 1e-10, (prep, frames)
         assert np.abs(ours - fused_z(kind, x, w)).max() > 1e-2  # the noise is there
 
 

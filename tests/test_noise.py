@@ -142,6 +142,37 @@ def test_noisy_expectations_equal_default_mixed_with_the_same_channels(kind, see
     ref = np.array(vn.reference_expectations(circuit(kind, n), x[1].numpy(), w.numpy(), model))
     assert np.abs(ours[1].numpy() - ref).max() < 1e-6
     assert np.abs(ours[1].numpy() - vn.exact(kind, x, w)[1].numpy()).max() > 1e-4  # the noise does something
+    # without gradients that was the Heisenberg-picture path; the density matrix (the path with gradients) too
+    assert np.abs(density_matrix_z(kind, x, w, model)[1].numpy() - ref).max() < 1e-6
+
+
+def density_matrix_z(kind, x, w, model):
+    """<Z> through the per-frame density matrix, the differentiable path (not the inference shortcut)."""
+    p = vn.readout_populations(vn.noisy_populations(kind, x, w, model), model)
+    return p @ fused.z_signs(QUBITS[kind]).to(p.dtype)
+
+
+@pytest.mark.parametrize("kind", QUBITS)
+def test_the_inference_shortcut_is_the_density_matrix_per_frame_and_is_cached_per_weights(kind):
+    """heisenberg_expectations (the <Z> observables pulled back once per weights and model) gives the density
+    matrix's numbers for every frame of a batch, for uniform and per-wire models, with gradients off; with
+    gradients on, expectations runs the density matrix; new weights are new observables, not a stale cache."""
+    n = QUBITS[kind]
+    w, x = weights_for(n, 21), inputs_for(kind, 5, 21)
+    rng = np.random.default_rng(3)
+    local = vn.LocalNoiseModel(one_qubit=rng.uniform(0, 0.05, (n, 3)).tolist(),
+                               two_qubit=rng.uniform(0, 0.05, (2, n, 7)).tolist(),
+                               readout=rng.uniform(0, 0.05, (n, 2)).tolist())
+    for model in (vn.NoiseModel.parse("depol=0.01,depol2=0.03,amp=0.02,phase=0.01,readout=0.03/0.02"), local):
+        dm = density_matrix_z(kind, x, w, model)
+        fast = vn.heisenberg_expectations(kind, x, w, model)
+        assert fast.shape == (5, n) and (fast - dm).abs().max() < 1e-12
+        assert (vn.expectations(kind, x, w, noise=model) - dm).abs().max() < 1e-12  # inference takes the shortcut
+        wg = w.clone().requires_grad_(True)
+        assert vn.expectations(kind, x, wg, noise=model).grad_fn is not None  # training: the density matrix
+        w2 = weights_for(n, 22)
+        assert (vn.heisenberg_expectations(kind, x, w2, model) - density_matrix_z(kind, x, w2, model)).abs().max() < 1e-12
+        assert (vn.heisenberg_expectations(kind, x, w2, model) - fast).abs().max() > 1e-3
 
 
 @pytest.mark.parametrize("kind", QUBITS)

@@ -45,6 +45,16 @@ populations to populations (checked: no coherence feeds a population), so it run
 alone, 2^n numbers per sample. Samples go through in chunks of about 2 MB of rho, so each pass stays
 in cache. All torch ops: differentiable with autograd (inputs and weights).
 
+**Exact noisy <Z> at inference** (:func:`heisenberg_expectations`, what :func:`expectations` runs without
+shots when no gradient is wanted). From where the ring starts to the read-out <Z_q>, the noisy circuit is
+a linear map that does not depend on the input; so each <Z_q> is a fixed linear functional of that
+starting vec(rho), computed once per (weights, model) by differentiating the map (its own gradient) and
+cached. A frame then costs x^T M_q x for the amplitude head (its starting state is x x^T) and one
+product with the embedding's product state for the angle head (layer 1 moved into the map), not a
+density-matrix simulation: 40-60x faster for the amplitude head, ~15x for the angle head, equal to the
+density matrix to ~1e-15 (``tests/test_noise.py``). Finite shots still need the whole noisy diagonal,
+so they run the density matrix.
+
 Verification (``tests/test_noise.py``): noisy expectations against PennyLane ``default.mixed`` with
 the same channels, both heads, to 1e-6 in float64; shots against exact probabilities and PennyLane's
 own ``default.qubit`` shot sampling with joint-distribution and correlation statistics that catch
@@ -52,6 +62,7 @@ planted wrong samplers.
 """
 from __future__ import annotations
 
+import functools
 import itertools
 import math
 import numbers
@@ -540,13 +551,7 @@ def _chunk(n: int, cdtype: torch.dtype) -> int:
     return max(1, (2 << 20) // (item * 4 ** n))
 
 
-def noisy_populations(kind: str, inputs: torch.Tensor, weights: torch.Tensor,
-                      model: "NoiseModel | LocalNoiseModel") -> torch.Tensor:
-    """The noisy final state's diagonal [B, 2^n] (before readout), from the density matrix; differentiable."""
-    n = _check(kind, inputs, weights)
-    real = inputs.dtype if inputs.dtype in (torch.float32, torch.float64) else torch.float64
-    cdtype = torch.complex128 if real == torch.float64 else torch.complex64
-    device = inputs.device
+def _channels(model, n: int, cdtype: torch.dtype, device) -> _Channels:
     model = _local(model, n)
     key = (model, cdtype, str(device))
     ch = _CHANNELS.get(key)
@@ -554,6 +559,14 @@ def noisy_populations(kind: str, inputs: torch.Tensor, weights: torch.Tensor,
         if len(_CHANNELS) > 32:
             _CHANNELS.clear()
         ch = _CHANNELS[key] = _Channels(model, cdtype, device)
+    return ch
+
+
+def _plan(kind: str, weights: torch.Tensor, model, n: int, real: torch.dtype, device) -> dict:
+    """The input-independent part of the noisy circuit for these weights and this model: the ring's
+    16 x 16 factors (single-qubit layers folded in), layer 1 of the angle head, the populations tail."""
+    cdtype = torch.complex128 if real == torch.float64 else torch.complex64
+    ch = _channels(model, n, cdtype, device)
     w = weights.to(real)
     n1 = ch.after_1q  # [n, 4, 4]: each wire's channels after a 1-qubit gate
     ry = n1 @ _ry_superop(w[:, :, 0], cdtype)  # [2, n, 4, 4]: RY and its channels, per layer and qubit
@@ -577,44 +590,135 @@ def noisy_populations(kind: str, inputs: torch.Tensor, weights: torch.Tensor,
     t1 = [_population_transfer(n1[q], 1).to(real) for q in range(n)]  # RZ itself leaves populations as they are
     t2 = [_population_transfer(g_tail[q], 2).to(real) for q in range(n)]
     order_after = list(range(1, n)) + [0]
-    diag = _diagonal_index(order_after, n).to(device)
+    return {"kind": kind, "n": n, "real": real, "cdtype": cdtype, "device": device, "ch": ch, "n1": n1,
+            "layer1": layer1, "ring": ring, "t1": t1, "t2": t2, "diag": _diagonal_index(order_after, n).to(device)}
+
+
+def _embedded(x: torch.Tensor, plan: dict) -> torch.Tensor:
+    """The angle head's qubits after the embedding's RY and its channels (and the embedding's own
+    channel): [b, n, 4] vec(rho_q), before layer 1."""
+    cdtype, ch = plan["cdtype"], plan["ch"]
+    e0 = torch.zeros(4, dtype=cdtype, device=plan["device"])
+    e0[0] = 1
+    emb = plan["n1"] @ _ry_superop(x.to(plan["real"]), cdtype)  # [b, n, 4, 4]: embedding RY and its channels
+    if ch.prep is not None:
+        emb = ch.prep @ emb
+    return (emb @ e0[:, None])[..., 0]
+
+
+def _initial(x: torch.Tensor, plan: dict) -> torch.Tensor:
+    """vec(rho) [b, 4^n] where the ring starts: the angle head's product state after layer 1's 1-qubit
+    gates, the amplitude head's prepared state (its layer 1 is folded into the ring)."""
+    n, b = plan["n"], x.shape[0]
+    if plan["kind"] == "angle":
+        v = (plan["layer1"] @ _embedded(x, plan)[..., None])[..., 0]  # [b, n, 4]
+        rho = v[:, 0]
+        for q in range(1, n):
+            rho = (rho[:, :, None] * v[:, q, None, :]).reshape(b, -1)
+        return rho
+    xs = x.to(plan["real"])
+    rho = (xs[:, :, None] * xs[:, None, :]).reshape(b, *([2] * (2 * n)))
+    return rho.permute(0, *[a for q in range(n) for a in (1 + q, 1 + n + q)]).reshape(b, 4 ** n).to(plan["cdtype"])
+
+
+def _evolve_rho(rho: torch.Tensor, plan: dict) -> torch.Tensor:
+    """vec(rho) [b, 4^n] at the ring's start -> the final populations [b, 2^n] (before readout)."""
+    n, ring = plan["n"], plan["ring"]
+    b = rho.shape[0]
+    for q in range(n - 1):
+        rho = _apply(rho, ring[q], q, n, 2)
+    # wrap-around: move qubit 0's digit to the end, so (n-1, 0) are the last two digits
+    rho = rho.reshape(b, 4, 4 ** (n - 1)).transpose(1, 2).reshape(b, 4 ** n)
+    rho = _apply(rho, ring[n - 1], n - 2, n, 2)
+    p = rho[:, plan["diag"]].real
+    for q in range(n):
+        p = _apply_populations(p, plan["t1"][q], (q,), n)
+    for q in range(n):
+        p = _apply_populations(p, plan["t2"][q], (q, (q + 1) % n), n)
+    return p
+
+
+def noisy_populations(kind: str, inputs: torch.Tensor, weights: torch.Tensor,
+                      model: "NoiseModel | LocalNoiseModel") -> torch.Tensor:
+    """The noisy final state's diagonal [B, 2^n] (before readout), from the density matrix; differentiable."""
+    n = _check(kind, inputs, weights)
+    real = inputs.dtype if inputs.dtype in (torch.float32, torch.float64) else torch.float64
+    plan = _plan(kind, weights, model, n, real, inputs.device)
     outs = []
-    chunk = _chunk(n, cdtype)
+    chunk = _chunk(n, plan["cdtype"])
     for start in range(0, inputs.shape[0], chunk):
-        x = inputs[start:start + chunk]
-        b = x.shape[0]
-        if kind == "angle":
-            e0 = torch.zeros(4, dtype=cdtype, device=device)
-            e0[0] = 1
-            emb = n1 @ _ry_superop(x.to(real), cdtype)  # [b, n, 4, 4]: embedding RY and its channels
-            if ch.prep is not None:
-                emb = ch.prep @ emb
-            v = (layer1 @ (emb @ e0[:, None]))[..., 0]  # [b, n, 4]: each qubit's rho after layer 1's 1q gates
-            rho = v[:, 0]
-            for q in range(1, n):
-                rho = (rho[:, :, None] * v[:, q, None, :]).reshape(b, -1)
-        else:
-            xs = x.to(real)
-            rho = (xs[:, :, None] * xs[:, None, :]).reshape(b, *([2] * (2 * n)))
-            rho = rho.permute(0, *[a for q in range(n) for a in (1 + q, 1 + n + q)]).reshape(b, 4 ** n).to(cdtype)
-        for q in range(n - 1):
-            rho = _apply(rho, ring[q], q, n, 2)
-        # wrap-around: move qubit 0's digit to the end, so (n-1, 0) are the last two digits
-        rho = rho.reshape(b, 4, 4 ** (n - 1)).transpose(1, 2).reshape(b, 4 ** n)
-        rho = _apply(rho, ring[n - 1], n - 2, n, 2)
-        p = rho[:, diag].real
-        for q in range(n):
-            p = _apply_populations(p, t1[q], (q,), n)
-        for q in range(n):
-            p = _apply_populations(p, t2[q], (q, (q + 1) % n), n)
-        outs.append(p)
+        outs.append(_evolve_rho(_initial(inputs[start:start + chunk], plan), plan))
     if not outs:
-        return torch.zeros(0, 2 ** n, dtype=real, device=device)
+        return torch.zeros(0, 2 ** n, dtype=real, device=inputs.device)
     return torch.cat(outs)
 
 
+# ------------------------------------------------- exact noisy <Z> at inference: the Heisenberg picture
+
+_OBSERVABLES: dict = {}  # (kind, weights bytes, model, device) -> the <Z> observables where the ring starts
+
+
+def _observables(kind: str, weights: torch.Tensor, model, n: int, device) -> torch.Tensor:
+    """The noisy circuit's <Z_q>, read out through the confusion, as linear functionals of vec(rho) where the
+    ring starts (the angle head: before layer 1): [n, 4^n] float64. The map from there to the read-out <Z>
+    does not depend on the input, so it is computed once per (weights, model), by differentiating it
+    (linear: its gradient is itself) at a real vec(rho), which the heads' starting states are; then every
+    frame costs a contraction instead of a density-matrix simulation."""
+    w = weights.detach().to(torch.float64).cpu()
+    key = (kind, w.numpy().tobytes(), model, n, str(device))
+    found = _OBSERVABLES.get(key)
+    if found is not None:
+        return found
+    with torch.enable_grad():
+        plan = _plan(kind, w.to(device), model, n, torch.float64, device)
+        start = torch.zeros(1, 4 ** n, dtype=torch.float64, device=device, requires_grad=True)
+        rho = start.to(plan["cdtype"])
+        if kind == "angle":  # layer 1 on a general state (in the forward pass it acts on the product's factors)
+            for q in range(n):
+                rho = _apply(rho, plan["layer1"][q], q, n, 1)
+        z = readout_populations(_evolve_rho(rho, plan), model) @ _signs(n, start)
+        rows = [torch.autograd.grad(z[0, q], start, retain_graph=q < n - 1)[0][0] for q in range(n)]
+    found = torch.stack(rows)
+    if kind == "amplitude":  # as a quadratic form on the amplitudes: [n, 2^n, 2^n], rows x cols, symmetrised
+        m = found.reshape(n, *([2] * (2 * n))).permute(0, *range(1, 2 * n, 2), *range(2, 2 * n + 1, 2))
+        m = m.reshape(n, 2 ** n, 2 ** n)
+        found = (m + m.transpose(1, 2)) / 2
+    if len(_OBSERVABLES) > 16:
+        _OBSERVABLES.clear()
+    _OBSERVABLES[key] = found
+    return found
+
+
+def heisenberg_expectations(kind: str, inputs: torch.Tensor, weights: torch.Tensor,
+                            model: "NoiseModel | LocalNoiseModel") -> torch.Tensor:
+    """Exact noisy <Z> [B, n] after the readout confusion, the same numbers as the density matrix (to ~1e-15
+    in float64), without one per frame: the amplitude head's <Z_q> is x^T M_q x, the angle head's the
+    contraction of its observable with the n single-qubit states of the embedding. No gradient (inference)."""
+    n = _check(kind, inputs, weights)
+    with torch.no_grad():
+        obs = _observables(kind, weights, model, n, inputs.device)
+        x = inputs.detach().to(torch.float64)
+        if kind == "amplitude":
+            z = ((x @ obs) * x).sum(-1).transpose(0, 1)  # [n, B, 2^n] -> [B, n]
+        else:
+            ch = _channels(model, n, torch.complex128, inputs.device)
+            embed = {"cdtype": torch.complex128, "real": torch.float64, "device": inputs.device, "ch": ch,
+                     "n1": ch.after_1q}
+            v = _embedded(x, embed)  # [B, n, 4]: real (RY, depolarising and damping keep vec(rho) real)
+            if bool((v.imag.abs() > 1e-12).any()):  # a channel that is not: the per-frame density matrix
+                p = readout_populations(noisy_populations(kind, x, weights.detach().to(torch.float64), model), model)
+                return (p @ _signs(n, p)).to(inputs.dtype)
+            u = v.real
+            rho = u[:, 0]  # the product state's vec(rho) [B, 4^n], then one matrix product (7x faster here
+            for q in range(1, n):  # than contracting the observable digit by digit)
+                rho = (rho[:, :, None] * u[:, q, None, :]).reshape(x.shape[0], -1)
+            z = rho @ obs.transpose(0, 1)
+    return z.to(inputs.dtype)
+
+
+@functools.lru_cache(maxsize=64)
 def _local(model, n: int) -> "LocalNoiseModel":
-    """Either model type as a LocalNoiseModel on n wires."""
+    """Either model type as a LocalNoiseModel on n wires (cached: building one checks every strength)."""
     if isinstance(model, NoiseModel):
         return model.local(n)
     if model.n_qubits != n:
@@ -741,6 +845,8 @@ def expectations(kind: str, inputs: torch.Tensor, weights: torch.Tensor, shots: 
             return exact(kind, inputs, weights)
         if not noise.gate_noise:
             return readout_expectations(exact(kind, inputs, weights), noise)
+        if not torch.is_grad_enabled() or not (inputs.requires_grad or weights.requires_grad):
+            return heisenberg_expectations(kind, inputs, weights, noise)
         p = readout_populations(noisy_populations(kind, inputs, weights, noise), noise)
         return (p @ _signs(n, p)).to(inputs.dtype)
     shots = _shots(shots)

@@ -655,7 +655,7 @@ def noisy_populations(kind: str, inputs: torch.Tensor, weights: torch.Tensor,
 
 # ------------------------------------------------- exact noisy <Z> at inference: the Heisenberg picture
 
-_OBSERVABLES: dict = {}  # (kind, weights bytes, model, device) -> the <Z> observables where the ring starts
+_OBSERVABLES: dict = {}  # (kind, weights bytes, model, n, device) -> the <Z> observables where the ring starts (4 kept)
 
 
 def _observables(kind: str, weights: torch.Tensor, model, n: int, device) -> torch.Tensor:
@@ -683,7 +683,7 @@ def _observables(kind: str, weights: torch.Tensor, model, n: int, device) -> tor
         m = found.reshape(n, *([2] * (2 * n))).permute(0, *range(1, 2 * n, 2), *range(2, 2 * n + 1, 2))
         m = m.reshape(n, 2 ** n, 2 ** n)
         found = (m + m.transpose(1, 2)) / 2
-    if len(_OBSERVABLES) > 16:
+    if len(_OBSERVABLES) >= 4:  # an amplitude entry is 19 MB
         _OBSERVABLES.clear()
     _OBSERVABLES[key] = found
     return found

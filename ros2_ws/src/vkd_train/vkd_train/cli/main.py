@@ -296,6 +296,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ray-address", default=None, help="Ray cluster address (default: RAY_ADDRESS or a local Ray)")
     p.set_defaults(func=_target("vkd_train.learn.warmstart:run"))
 
+    p = sub.add_parser("robustness", help="VQC heads read out with shots, noise and device models: a grid of evaluations (resumable)",
+                       description="Evaluate, for every env x teacher x VQC head of CONFIG, the distilled student at each read-out: "
+                       "the exact <Z>, N shots, depolarising noise, IBM device models (each cell what `vkd evaluate` prints "
+                       "with those flags), and the classical reference head once. Rerun the same command to resume. Then "
+                       "`vkd report OUT --out DIR` draws return against shots and against noise with 95 % CIs.")
+    p.add_argument("config", help="grid YAML, e.g. configs/robustness.yaml")
+    p.add_argument("--seed", type=COUNT, default=None,
+                   help="evaluation seed: episode k is seeded SEED + k, the shots' generator and the transpiler SEED "
+                        "(default: the config's `seed`, else 2000000)")
+    p.add_argument("--executor", choices=("local", "ray"), default="local", help="local process pool (default) or Ray tasks")
+    p.add_argument("--jobs", type=POSITIVE_INT, default=1, help="parallel cells")
+    p.add_argument("--ray-address", default=None, help="Ray cluster address (default: RAY_ADDRESS or a local Ray)")
+    p.set_defaults(func=_target("vkd_train.learn.robustness:run"))
+
     p = sub.add_parser("report", help="tables (Markdown, CSV) and figures from a results folder")
     p.add_argument("results_dir", help="a sweep's results folder (runs/<name>), or any folder of result.json files")
     p.add_argument("--out", required=True, help="directory for report.md, tables (.md, .csv) and figures (.png)")

@@ -46,7 +46,7 @@ def collect(root: Path) -> list[dict]:
     rows = []
     for f in sorted(root.rglob("result.json")):
         r = _read_result(f)
-        if is_finetune_result(r):  # a `vkd finetune` result: finetune_report's
+        if is_finetune_result(r) or r.get("kind") == "robustness":  # finetune_report's, robustness.report's
             continue
         budget = r["config"].get("budget")
         teacher_seed = None
@@ -64,6 +64,8 @@ def _read_result(f: Path) -> dict:
     except (OSError, UnicodeDecodeError, ValueError) as error:
         raise VkdError(f"{f} is not a readable result ({type(error).__name__}: {error})",
                        "remove it (its run is redone by rerunning the sweep) or repair it") from None
+    if isinstance(r, dict) and r.get("kind") == "robustness":  # checked by vkd_train.learn.robustness.collect
+        return r
     need = ("curve", "steps_to_threshold", "env", "head", "config") if isinstance(r, dict) and "curve" in r else \
         ("env", "head", "selected", "final", "config", "dataset")
     if not isinstance(r, dict) or any(k not in r for k in need) or not isinstance(r["config"], dict):
@@ -636,6 +638,14 @@ def finetune_figure(rows: list[dict], path: Path) -> None:
 
 def run(args: argparse.Namespace) -> int:
     root = Path(args.results_dir)
+    if root.is_dir() and not collect(root) and not collect_finetune(root):
+        from vkd_train.learn import robustness
+
+        if robustness.collect(root):  # a folder of `vkd robustness` cells
+            w = robustness.report(root, Path(args.out))
+            print(w["markdown"])
+            print(f"\nwrote {args.out}/report.md, robustness (.md, .csv) and robustness.png from {w['cells']} cells")
+            return 0
     if root.is_dir() and not collect(root) and collect_finetune(root):  # a folder of `vkd finetune` runs
         w = finetune_report(root, Path(args.out))
         print(w["markdown"])

@@ -669,8 +669,21 @@ def _observables(kind: str, weights: torch.Tensor, model, n: int, device) -> tor
     found = _OBSERVABLES.get(key)
     if found is not None:
         return found
+    threads = torch.get_num_threads()  # one thread: many mid-sized ops, which stall on 2 busy cores (0.9 s -> 11.6 s
+    torch.set_num_threads(1)           # measured for the amplitude head with 2 threads)
+    try:
+        found = _pull_back(kind, w.to(device), model, n, device)
+    finally:
+        torch.set_num_threads(threads)
+    if len(_OBSERVABLES) >= 4:  # an amplitude entry is 19 MB
+        _OBSERVABLES.clear()
+    _OBSERVABLES[key] = found
+    return found
+
+
+def _pull_back(kind: str, w: torch.Tensor, model, n: int, device) -> torch.Tensor:
     with torch.enable_grad():
-        plan = _plan(kind, w.to(device), model, n, torch.float64, device)
+        plan = _plan(kind, w, model, n, torch.float64, device)
         start = torch.zeros(1, 4 ** n, dtype=torch.float64, device=device, requires_grad=True)
         rho = start.to(plan["cdtype"])
         if kind == "angle":  # layer 1 on a general state (in the forward pass it acts on the product's factors)
@@ -683,9 +696,6 @@ def _observables(kind: str, weights: torch.Tensor, model, n: int, device) -> tor
         m = found.reshape(n, *([2] * (2 * n))).permute(0, *range(1, 2 * n, 2), *range(2, 2 * n + 1, 2))
         m = m.reshape(n, 2 ** n, 2 ** n)
         found = (m + m.transpose(1, 2)) / 2
-    if len(_OBSERVABLES) >= 4:  # an amplitude entry is 19 MB
-        _OBSERVABLES.clear()
-    _OBSERVABLES[key] = found
     return found
 
 

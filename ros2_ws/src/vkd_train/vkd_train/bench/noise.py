@@ -2,9 +2,10 @@
 
 Side by side in one run, per head (angle 8 qubits, amplitude 9 qubits), per sample:
 
-* exact noisy <Z> (density matrix, the channel rule of ``vkd_policy.noise``) against PennyLane
-  ``default.mixed`` running the same circuit with the same channels (target >= 100x); the largest
-  difference between the two is printed too;
+* exact noisy <Z> (the channel rule of ``vkd_policy.noise``; at inference the Heisenberg-picture shortcut,
+  its one-time pull-back per weights printed apart) against PennyLane ``default.mixed`` running the same
+  circuit with the same channels (target >= 100x); the largest difference between the two is printed too,
+  and the per-frame density matrix (the path with gradients, as training takes) on the same batch;
 * <Z> from 1024 joint shots against PennyLane ``default.qubit`` with ``shots=1024`` and ``qml.sample()``
   of all wires (target >= 100x).
 
@@ -71,9 +72,15 @@ def measure(samples: int, seed: int, model: vnoise.NoiseModel) -> dict:
 
         # vkd's side in interleaved rounds, on 1 and on 2 torch threads, each keeping its best round:
         # on shared cores a descheduled worker thread stalls a 2-thread op for a while
-        best = {(what, t): float("inf") for what in ("noisy", "shots") for t in THREADS}
+        best = {(what, t): float("inf") for what in ("noisy", "density", "shots") for t in THREADS}
         shot_gen = torch.Generator().manual_seed(seed)
+        vnoise._OBSERVABLES.clear()
+        start = time.perf_counter()
+        vnoise.heisenberg_expectations(kind, noisy_x[:1], weights, model)
+        pull_back = time.perf_counter() - start
         jobs = {"noisy": (lambda: vnoise.expectations(kind, noisy_x, weights, noise=model), len(noisy_x)),
+                "density": (lambda: vnoise.readout_populations(vnoise.noisy_populations(kind, noisy_x, weights, model),
+                                                               model), len(noisy_x)),
                 "shots": (lambda: vnoise.expectations(kind, shots_x, weights, shots=SHOTS, generator=shot_gen),
                           len(shots_x))}
         threads = torch.get_num_threads()
@@ -90,7 +97,7 @@ def measure(samples: int, seed: int, model: vnoise.NoiseModel) -> dict:
         finally:
             torch.set_num_threads(threads)
         fastest = {what: min(THREADS, key=lambda t: best[what, t]) for what in jobs}
-        fused_noisy, fused_shots = (best[what, fastest[what]] for what in ("noisy", "shots"))
+        fused_noisy, density, fused_shots = (best[what, fastest[what]] for what in ("noisy", "density", "shots"))
         ours = vnoise.expectations(kind, noisy_x[:samples], weights, noise=model)
         ref_times, diffs = [], []
         for i in range(samples):
@@ -109,7 +116,8 @@ def measure(samples: int, seed: int, model: vnoise.NoiseModel) -> dict:
             "head": kind, "qubits": n,
             "noisy": {"fused_per_sample_s": fused_noisy, "fused_batch": len(noisy_x), "fused_threads": fastest["noisy"],
                       "default_mixed_per_sample_s": mixed, "default_mixed_samples": len(ref_times),
-                      "ratio": mixed / fused_noisy, "max_abs_diff": max(diffs)},
+                      "ratio": mixed / fused_noisy, "max_abs_diff": max(diffs), "pull_back_s": pull_back,
+                      "density_matrix_per_sample_s": density, "density_matrix_ratio": mixed / density},
             "shots": {"shots": SHOTS, "fused_per_sample_s": fused_shots, "fused_batch": len(shots_x),
                       "fused_threads": fastest["shots"],
                       "default_qubit_per_sample_s": qubit, "default_qubit_samples": len(qubit_times),
@@ -203,7 +211,11 @@ def run(args: argparse.Namespace) -> int:
         a, b = r["noisy"], r["shots"]
         print(f"{r['head']:10s} {'noisy <Z> (exact)':22s} {a['fused_per_sample_s'] * 1e3:9.2f}ms "
               f"{a['default_mixed_per_sample_s']:9.2f}s {a['ratio']:8.0f}x  {'met' if a['ratio'] >= TARGET else 'NOT met'}"
-              f"  (default.mixed; max |diff| {a['max_abs_diff']:.1e}; fused on {a['fused_threads']} thread(s))")
+              f"  (default.mixed; max |diff| {a['max_abs_diff']:.1e}; fused on {a['fused_threads']} thread(s); "
+              f"pulled back once per weights in {a['pull_back_s']:.2f}s)")
+        print(f"{'':10s} {'  per-frame density m.':22s} {a['density_matrix_per_sample_s'] * 1e3:9.2f}ms "
+              f"{a['default_mixed_per_sample_s']:9.2f}s {a['density_matrix_ratio']:8.0f}x  "
+              f"(the path with gradients, as noise-aware training runs it)")
         print(f"{'':10s} {f'<Z> from {SHOTS} shots':22s} {b['fused_per_sample_s'] * 1e6:9.1f}us "
               f"{b['default_qubit_per_sample_s'] * 1e3:9.2f}ms {b['ratio']:8.0f}x  {'met' if b['ratio'] >= TARGET else 'NOT met'}"
               f"  (default.qubit, shots={SHOTS}; fused on {b['fused_threads']} thread(s))")

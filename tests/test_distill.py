@@ -111,3 +111,32 @@ def test_distillation_learns_and_best_pt_is_the_best_evaluation_s_checkpoint(bag
         again = evaluate(policy.act, "acrobot", episodes=3, seed=r["config"]["eval_seed"])
         assert again["returns"] == want["returns"], name
     assert len({tuple(e["returns"]) for e in evals}) > 1  # the evaluations differ: the selection chose
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_noise_aware_distillation_trains_and_evaluates_through_the_read_out(bag, tmp_path):
+    """--shots/--noise: the head trains with the shot estimate of the noisy <Z> forward (and the exact noisy
+    gradient back) and is evaluated with that read-out, deterministically per seed, and says so in result.json;
+    the noise-free run of the same seed is another training. A classical head or a bad spec is refused before
+    the bag is read (exit code 2, no traceback)."""
+    path, teacher = bag
+    noisy_args = ("--epochs", "1", "--noise", "depol=0.05,depol2=0.05", "--shots", "16")
+    plain = _distill(path, tmp_path / "plain", "angle", extra=("--epochs", "1"))
+    a = _distill(path, tmp_path / "a", "angle", extra=noisy_args)
+    b = _distill(path, tmp_path / "b", "angle", extra=noisy_args)
+    assert plain["readout"] == "exact" and a["readout"] == "16 shots, noise depol=0.05,depol2=0.05"
+    assert a["config"]["shots"] == 16 and a["config"]["noise"] == "depol=0.05,depol2=0.05"
+    assert a["losses"] == b["losses"] and a["evaluations"][0]["returns"] == b["evaluations"][0]["returns"]
+    assert a["losses"] != plain["losses"]
+    from vkd_policy import load_policy
+
+    student = load_policy(tmp_path / "a" / "final.pt", teacher=teacher)  # a plain head checkpoint; its config says how
+    assert student.metadata["config"]["noise"] == "depol=0.05,depol2=0.05"
+    for args, message in ((("--head", "d8", "--noise", "depol=0.1"), "d8 is classical"),
+                          (("--head", "angle", "--noise", "bogus=1"), "'bogus'"),
+                          (("--head", "angle", "--shots", "-3"), "--shots")):
+        done = subprocess.run([VKD, "distill", "--bag", str(tmp_path / "no-such-bag"), *args, "--out", str(tmp_path / "x")],
+                              capture_output=True, text=True, timeout=120)
+        assert done.returncode == 2 and message in done.stderr and "Traceback" not in done.stderr, done.stderr
+        assert not (tmp_path / "x").exists()

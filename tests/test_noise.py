@@ -485,10 +485,60 @@ def test_a_head_with_shots_or_noise_uses_them(kind):
     expected = head.readout(vn.expectations(kind, inputs, head.weights.detach(), shots=256, seed=4))
     assert torch.allclose(shot, expected, atol=1e-6)  # float32 rounding of the readout layer only
     head.shots, head.noise = None, vn.NoiseModel(0.01, 0.02, 0.01, 0.01, (0.02, 0.02))
-    logits = head(features)  # training path: through the density matrix, not the exact shortcut
+    logits = head(features)  # training path: vkd_policy.noise.train_expectations
     assert not torch.allclose(logits, exact, atol=1e-4)
     logits.sum().backward()
     assert head.weights.grad is not None and float(head.weights.grad.abs().sum()) > 0
+    # the gradient is the density matrix's (autograd through every sample's rho), parameters and inputs alike
+    head.zero_grad()
+    probe = torch.randn(4, 2, generator=torch.Generator().manual_seed(2))
+    (head(features) * probe).sum().backward()
+    ours = [p.grad.clone() for p in head.parameters()]
+    head.zero_grad()
+    inputs = head.circuit_inputs(features)
+    p = vn.readout_populations(vn.noisy_populations(kind, inputs, head.weights, head.noise), head.noise)
+    (head.readout((p @ fused.z_signs(head.n_qubits).to(p.dtype)).float()) * probe).sum().backward()
+    for a, b in zip(ours, [p.grad for p in head.parameters()]):
+        assert torch.allclose(a, b, atol=1e-5, rtol=1e-4)
+
+
+def _dm_z(kind, x, w, model):
+    p = vn.readout_populations(vn.noisy_populations(kind, x, w, model), model)
+    return p @ fused.z_signs(QUBITS[kind]).to(p.dtype)
+
+
+@pytest.mark.parametrize("kind", QUBITS)
+def test_training_through_noise_and_shots_has_the_exact_noisy_gradient(kind):
+    """train_expectations: the forward values are the read-out's (the shot estimate with the same generator, or
+    the exact noisy <Z>); the gradient, for inputs and weights, is autograd's through the per-sample density
+    matrix (float64, 1e-12), for a uniform and a per-wire model; without gate noise under shots it is the fused
+    circuit's gradient."""
+    n = QUBITS[kind]
+    w, x = weights_for(n, 31), inputs_for(kind, 5, 31)
+    probe = torch.randn(5, n, dtype=torch.float64, generator=torch.Generator().manual_seed(6))
+    rng = np.random.default_rng(8)
+    local = vn.LocalNoiseModel(one_qubit=rng.uniform(0, 0.05, (n, 3)).tolist(),
+                               two_qubit=rng.uniform(0, 0.05, (2, n, 7)).tolist(),
+                               readout=rng.uniform(0, 0.05, (n, 2)).tolist())
+
+    def grads(fn):
+        xg, wg = x.clone().requires_grad_(True), w.clone().requires_grad_(True)
+        z = fn(xg, wg)
+        return (z.detach(), *torch.autograd.grad((z * probe).sum(), (xg, wg)))
+
+    for model in (vn.NoiseModel.parse("depol=0.02,depol2=0.04,amp=0.03,phase=0.02,readout=0.04/0.01"), local):
+        z_ref, gx_ref, gw_ref = grads(lambda a, b: _dm_z(kind, a, b, model))
+        z, gx, gw = grads(lambda a, b: vn.train_expectations(kind, a, b, noise=model))
+        assert (z - z_ref).abs().max() < 1e-12 and (gx - gx_ref).abs().max() < 1e-12 and (gw - gw_ref).abs().max() < 1e-12
+        z, gx, gw = grads(lambda a, b: vn.train_expectations(kind, a, b, shots=32, noise=model,
+                                                             generator=torch.Generator().manual_seed(3)))
+        assert torch.equal(z, vn.expectations(kind, x, w, shots=32, noise=model, generator=torch.Generator().manual_seed(3)))
+        assert (z - z_ref).abs().max() > 1e-3  # the forward is the shot estimate
+        assert (gx - gx_ref).abs().max() < 1e-12 and (gw - gw_ref).abs().max() < 1e-12
+    readout = vn.NoiseModel(readout=(0.05, 0.02))  # no gate noise: the fused gradient, read through the confusion
+    z, gx, gw = grads(lambda a, b: vn.train_expectations(kind, a, b, shots=32, noise=readout, generator=torch.Generator()))
+    _, gx_ref, gw_ref = grads(lambda a, b: vn.readout_expectations(vn.exact(kind, a, b), readout))
+    assert (gx - gx_ref).abs().max() < 1e-10 and (gw - gw_ref).abs().max() < 1e-10
 
 
 # ----------------------------------------------------------------------------- the CLI

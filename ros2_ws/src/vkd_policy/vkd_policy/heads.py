@@ -150,8 +150,13 @@ class VQCHead(nn.Module):
         if self._hardware():
             from vkd_policy import noise
 
-            return noise.expectations(self.kind, inputs, self.weights.to(inputs.dtype), shots=self.shots,
-                                      noise=self.noise, generator=self.generator)
+            weights = self.weights.to(inputs.dtype)
+            if torch.is_grad_enabled() and (inputs.requires_grad or weights.requires_grad):
+                # training (noise-aware distillation): the same read-out forward, the exact noisy gradient back
+                return noise.train_expectations(self.kind, inputs, weights, shots=self.shots, noise=self.noise,
+                                                generator=self.generator)
+            return noise.expectations(self.kind, inputs, weights, shots=self.shots, noise=self.noise,
+                                      generator=self.generator)
         if self.backend == "fused":
             if not torch.is_grad_enabled() or not (inputs.requires_grad or self.weights.requires_grad):
                 # inference: the compiled map (cached per weights version), 3 ops instead of ~30

@@ -866,6 +866,109 @@ def expectations(kind: str, inputs: torch.Tensor, weights: torch.Tensor, shots: 
     return ((counts @ _signs(n, counts)) / shots).to(inputs.dtype)
 
 
+# ----------------------------------------------------------------------------- training through the read-out
+
+def _aggregate(kind: str, x: torch.Tensor, g: torch.Tensor, plan: dict, chunk: int = 32) -> torch.Tensor:
+    """sum_b g[b, q] vec(rho_b) [n, 4^n] (complex), rho_b the starting state of sample b where the pulled-back
+    map starts (amplitude: x_b x_b^T; angle: the embedding's product state, before layer 1)."""
+    n = plan["n"]
+    if kind == "amplitude":
+        m = torch.stack([(x * g[:, q:q + 1]).transpose(0, 1) @ x for q in range(n)])  # [n, 2^n, 2^n]
+        m = m.reshape(n, *([2] * (2 * n))).permute(0, *[a for q in range(n) for a in (1 + q, 1 + n + q)])
+        return m.reshape(n, 4 ** n).to(plan["cdtype"])
+    out = torch.zeros(n, 4 ** n, dtype=torch.float64, device=x.device)
+    for start in range(0, x.shape[0], chunk):
+        u = _embedded(x[start:start + chunk], plan).real
+        rho = u[:, 0]
+        for q in range(1, n):
+            rho = (rho[:, :, None] * u[:, q, None, :]).reshape(u.shape[0], -1)
+        out += g[start:start + chunk].transpose(0, 1) @ rho
+    return out.to(plan["cdtype"])
+
+
+class _NoisyZ(torch.autograd.Function):
+    """Noisy <Z> [B, n] with the gradient of the exact noisy <Z> (the straight-through rule under shots).
+
+    Forward: the shot estimate when ``shots`` is set (the density matrix's diagonal, then joint shots), else the
+    exact noisy <Z> (the Heisenberg shortcut). Backward: for the weights, the pulled-back map is linear in the
+    starting state, so sum_b g_bq d<Z_bq>/dtheta is the gradient of sum_q <Z_q> of ONE state per qubit,
+    sum_b g_bq rho_b, through the density matrix: n simulations per batch, not B. For the inputs: the gradient
+    of the shortcut's contraction with the observables held fixed (x^T M x, or the embedding's product)."""
+
+    @staticmethod
+    def forward(ctx, inputs, weights, kind, model, shots, generator):
+        ctx.kind, ctx.model = kind, model
+        ctx.save_for_backward(inputs, weights)
+        if shots is None:
+            return heisenberg_expectations(kind, inputs, weights, model)
+        counts = draw_counts(measured_populations(kind, inputs, weights, model), shots, generator).to(torch.float64)
+        return ((counts @ _signs(weights.shape[1], counts)) / shots).to(inputs.dtype)
+
+    @staticmethod
+    def backward(ctx, grad):
+        inputs, weights = ctx.saved_tensors
+        kind, model = ctx.kind, ctx.model
+        n = weights.shape[1]
+        g = grad.detach().to(torch.float64)
+        x = inputs.detach().to(torch.float64)
+        grad_x = grad_w = None
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)  # as the pull-back: mid-sized ops that stall on 2 busy cores
+        try:
+            with torch.enable_grad():
+                if ctx.needs_input_grad[1]:
+                    w = weights.detach().to(torch.float64).requires_grad_(True)
+                    plan = _plan(kind, w, model, n, torch.float64, inputs.device)
+                    with torch.no_grad():
+                        rho_bar = _aggregate(kind, x, g, plan)
+                    total = torch.zeros((), dtype=torch.float64, device=inputs.device)
+                    for q in range(n):  # one state at a time: the graph of one 4^n density matrix in memory
+                        rho = rho_bar[q:q + 1]
+                        if kind == "angle":
+                            for k in range(n):
+                                rho = _apply(rho, plan["layer1"][k], k, n, 1)
+                        z = readout_populations(_evolve_rho(rho, plan), model) @ _signs(n, w)
+                        total = total + z[0, q]
+                    grad_w = torch.autograd.grad(total, w)[0].to(weights.dtype)
+                if ctx.needs_input_grad[0]:
+                    obs = _observables(kind, weights, model, n, inputs.device)
+                    if kind == "amplitude":
+                        grad_x = 2 * sum((x @ obs[q]) * g[:, q:q + 1] for q in range(n))
+                    else:
+                        xg = x.clone().requires_grad_(True)
+                        ch = _channels(model, n, torch.complex128, inputs.device)
+                        u = _embedded(xg, {"cdtype": torch.complex128, "real": torch.float64, "device": inputs.device,
+                                           "ch": ch, "n1": ch.after_1q}).real
+                        rho = u[:, 0]
+                        for q in range(1, n):
+                            rho = (rho[:, :, None] * u[:, q, None, :]).reshape(x.shape[0], -1)
+                        grad_x = torch.autograd.grad(rho @ obs.transpose(0, 1), xg, g)[0]
+                    grad_x = grad_x.to(inputs.dtype)
+        finally:
+            torch.set_num_threads(threads)
+        return grad_x, grad_w, None, None, None, None
+
+
+def train_expectations(kind: str, inputs: torch.Tensor, weights: torch.Tensor, shots: int | None = None,
+                       noise: "NoiseModel | LocalNoiseModel | None" = None,
+                       generator: torch.Generator | None = None) -> torch.Tensor:
+    """<Z> [B, n] as :func:`expectations` reads it out (the same forward values), with a gradient also under
+    shots: the gradient of the exact (noisy) <Z>, which the shot estimate is an unbiased estimate of (the
+    straight-through rule; parameter-shift on hardware would estimate that same gradient from shots, at two
+    circuits per parameter). What noise-aware distillation trains through; the exact noisy gradient costs n
+    density-matrix simulations per batch (:class:`_NoisyZ`), not one per sample."""
+    n = _check(kind, inputs, weights)
+    noise = noise or NoiseModel()
+    if noise.gate_noise:
+        return _NoisyZ.apply(inputs, weights, kind, noise, None if shots is None else _shots(shots), generator)
+    z = readout_expectations(exact(kind, inputs, weights), noise)  # differentiable (the fused path)
+    if shots is None:
+        return z
+    counts = draw_counts(measured_populations(kind, inputs, weights, noise), _shots(shots), generator).to(torch.float64)
+    est = ((counts @ _signs(n, counts)) / shots).to(z.dtype)
+    return est + (z - z.detach())
+
+
 # ----------------------------------------------------------------------------- PennyLane's side
 
 def reference_operations(circuit, inputs, weights, model: NoiseModel | None = None) -> list:

@@ -236,6 +236,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=POSITIVE_INT, default=1,
                    help="CPU threads (default 1: more threads on busy cores slow these small steps down); "
                         "torch's, and for a VQC head on the fused C kernels the kernels' during training")
+    _readout(p)
+    p.epilog = ("Noise-aware distillation: --shots/--noise/--device-model set the VQC head's read-out for training "
+                "and for its evaluations. The forward pass reads <Z> out as set (N joint shots, the noisy state); the "
+                "gradient is that of the exact noisy <Z> (straight-through under shots). See docs/hardware.md.")
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--force", action="store_true", help="replace an existing result in --out")
     p.set_defaults(func=_target("vkd_train.learn.distill:run"))

@@ -148,6 +148,7 @@ def distill(cfg: dict, progress: bool = True) -> dict:
     n_actions = data.n_actions
     head = make_head(cfg["head"], n_actions, backend=cfg["backend"])
     quantum = cfg["head"] in QUANTUM
+    readout = _configure_readout(head, cfg, quantum)
     lr = cfg["lr"] if cfg["lr"] is not None else DEFAULT_LR["classical"]
     lr_circuit = cfg.get("lr_circuit") if cfg.get("lr_circuit") is not None else DEFAULT_LR["quantum"]
     if cfg["head"] == "angle":
@@ -244,7 +245,7 @@ def distill(cfg: dict, progress: bool = True) -> dict:
         "eval_seconds": sum(e["seconds"] for e in evals), "losses": losses,
         "dataset": {"steps": len(data), "episodes": data.n_episodes, "sha256": data.sha256(), "bags": data.sources},
         "teacher": {"path": str(teacher_path), "encoder_sha256": teacher.metadata["encoder_sha256"]},
-        "config": {**cfg, "lr": lr, "lr_circuit": lr_circuit if quantum else None},
+        "config": {**cfg, "lr": lr, "lr_circuit": lr_circuit if quantum else None}, "readout": readout,
     }
     tmp = out / "result.json.tmp"
     tmp.write_text(json.dumps(result, indent=2))
@@ -252,12 +253,32 @@ def distill(cfg: dict, progress: bool = True) -> dict:
     return result
 
 
+def _readout_of(cfg: dict) -> tuple[int, str, str]:
+    return int(cfg.get("shots") or 0), str(cfg.get("noise") or ""), str(cfg.get("device_model") or "")
+
+
+def _configure_readout(head, cfg: dict, quantum: bool) -> str:
+    """Noise-aware distillation: the VQC head trains and is evaluated with this read-out (shots drawn from a
+    generator seeded ``seed``); "exact" when none is set. A classical head with one set is refused."""
+    from vkd_policy.readout import check_readout, configure_readout
+
+    shots, noise, device_model = _readout_of(cfg)
+    check_readout(shots, noise, device_model)
+    if not (shots or noise.strip() or device_model.strip()):
+        return "exact"
+    if not quantum:
+        raise VkdError(f"--shots/--noise/--device-model are a VQC head's read-out; {cfg['head']} is classical",
+                       "distil an angle or amplitude head with them, or leave them out")
+    return configure_readout(head, shots, noise, device_model, cfg["seed"])
+
+
 def config_from_args(args: argparse.Namespace) -> dict:
     return {"bag": [str(b) for b in args.bag], "head": args.head, "budget": args.budget, "temperature": args.temperature,
             "epochs": args.epochs, "batch_size": args.batch_size, "lr": args.lr, "lr_circuit": args.lr_circuit,
             "seed": args.seed,
             "eval_every": args.eval_every, "eval_episodes": args.eval_episodes, "eval_seed": args.eval_seed,
-            "backend": args.backend, "out": str(args.out), "teacher": args.teacher, "threads": args.threads}
+            "backend": args.backend, "out": str(args.out), "teacher": args.teacher, "threads": args.threads,
+            "shots": args.shots, "noise": args.noise, "device_model": args.device_model}
 
 
 def run(args: argparse.Namespace) -> int:
@@ -271,11 +292,19 @@ def run(args: argparse.Namespace) -> int:
         raise VkdError("--epochs, --eval-every, --batch-size and --eval-episodes must be positive")
     if cfg["temperature"] <= 0 or not math.isfinite(cfg["temperature"]):
         raise VkdError(f"--temperature must be positive, got {cfg['temperature']}")
+    from vkd_policy.readout import check_readout
+
+    shots, noise, device_model = _readout_of(cfg)
+    check_readout(shots, noise, device_model)  # a bad read-out: refused before the bag is read
+    if (shots or noise.strip() or device_model.strip()) and args.head not in QUANTUM:
+        raise VkdError(f"--shots/--noise/--device-model are a VQC head's read-out; {args.head} is classical",
+                       "distil an angle or amplitude head with them, or leave them out")
     r = distill(cfg)
     print(f"{r['head']} on {r['env']}: selected {r['selected']:.1f} (final {r['final']:.1f}, best {r['best']:.1f} at "
           f"epoch {r['best_epoch']}, drift {r['drift']:.1f}); {r['head_parameters']} head parameters "
           f"({r['reduction_vs_d512']:.1f}% fewer than D512); training {r['train_seconds']:.1f} s"
           + (f", {100 * r['quantum_fraction']:.1f}% in the circuit simulation" if r["quantum_seconds"] else "")
+          + (f"; trained and evaluated with read-out: {r['readout']}" if r["readout"] != "exact" else "")
           + f"; wrote {cfg['out']}/result.json")
     return 0
 

@@ -130,6 +130,7 @@ def pytest_collection_modifyitems(config, items):
 
 
 #: The test files that take longest, longest first (see pytest_collection_modifyitems).
-LONGEST_FILES = ("test_node_trust.py", "test_teacher.py", "test_ros2_verbs.py", "test_bags.py", "test_distill.py",
-                 "test_sweep_report.py", "test_finetune.py", "test_toy_task.py", "test_namespaces.py", "test_device.py", "test_head_frames.py",
+LONGEST_FILES = ("test_distill.py", "test_node_trust.py", "test_teacher.py", "test_ros2_verbs.py", "test_bags.py",
+                 "test_sweep_report.py", "test_finetune.py", "test_toy_task.py", "test_robustness.py", "test_namespaces.py",
+                 "test_device.py", "test_head_frames.py",
                  "test_lifecycle.py", "test_params_file.py", "test_loop.py", "test_routes.py", "test_faults.py")

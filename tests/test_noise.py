@@ -173,6 +173,32 @@ def test_the_inference_shortcut_is_the_density_matrix_per_frame_and_is_cached_pe
         w2 = weights_for(n, 22)
         assert (vn.heisenberg_expectations(kind, x, w2, model) - density_matrix_z(kind, x, w2, model)).abs().max() < 1e-12
         assert (vn.heisenberg_expectations(kind, x, w2, model) - fast).abs().max() > 1e-3
+    # an empty batch, and torch.inference_mode (where autograd, so the pull-back, cannot run: the density matrix)
+    assert vn.expectations(kind, x[:0], w, noise=local).shape == (0, n)
+    with torch.inference_mode():
+        inferred = vn.expectations(kind, x, w, noise=local)
+    assert (inferred - density_matrix_z(kind, x, w, local)).abs().max() < 1e-12
+    assert (vn.train_expectations(kind, x, w.clone().requires_grad_(True), noise=local).detach()
+            - inferred).abs().max() < 1e-12  # the channels cached under inference mode still train
+
+
+@pytest.mark.parametrize("kind", QUBITS)
+def test_inference_takes_the_shortcut_not_a_density_matrix_per_frame(kind, monkeypatch):
+    """Without gradients, expectations must not simulate a density matrix per frame (the point of the
+    shortcut): with noisy_populations made to fail, it still answers, and the answer is the shortcut's."""
+    n = QUBITS[kind]
+    w, x = weights_for(n, 23), inputs_for(kind, 4, 23)
+    model = vn.NoiseModel.parse("depol=0.01,depol2=0.02,readout=0.02")
+    want = density_matrix_z(kind, x, w, model)
+    vn.heisenberg_expectations(kind, x, w, model)  # the pull-back (it runs the density-matrix code once, per weights)
+
+    def per_frame(*args, **kwargs):
+        raise AssertionError("a density matrix per frame at inference")
+
+    monkeypatch.setattr(vn, "noisy_populations", per_frame)
+    with torch.no_grad():
+        got = vn.expectations(kind, x, w, noise=model)
+    assert (got - want).abs().max() < 1e-12
 
 
 @pytest.mark.parametrize("kind", QUBITS)

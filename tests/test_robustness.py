@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import csv
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -27,10 +28,10 @@ VKD = [sys.executable, "-m", "vkd_train.cli"]
 STUDENTS = str(ROOT / "models/heads/{env}_seed{teacher_seed}_{head}.pt")
 
 
-def config(tmp_path: Path, **over) -> Path:
+def config(tmp_path: Path, over: dict | None = None, **kw) -> Path:
     cfg = {"envs": ["acrobot"], "teacher_seeds": [0], "heads": ["angle", "amplitude"], "students": STUDENTS,
            "shots": [8], "noise": [0.05], "device_models": ["torino"], "episodes": 2, "seed": 11,
-           "out": str(tmp_path / "rob"), **over}
+           "out": str(tmp_path / "rob"), **(over or {}), **kw}
     path = tmp_path / "rob.yaml"
     path.write_text(yaml.safe_dump(cfg))
     return path
@@ -67,6 +68,8 @@ def test_cells_are_vkd_evaluate_s_numbers_a_rerun_resumes_and_the_report_draws_t
         assert got["readout"] == ref["readout"] and got["seed"] == 11 and got["episodes"] == 2
     for head in ("angle", "amplitude"):
         assert cell[f"{head}/device-FakeTorino"]["readout"] == "device model FakeTorino (fast route)"
+    ref = evaluate_json(capsys, "angle", "--device-model", "FakeTorino")  # the same transpile seed and calibration
+    assert cell["angle/device-FakeTorino"]["returns"] == ref["returns"] and ref["readout"] == cell["angle/device-FakeTorino"]["readout"]
     ref = evaluate_json(capsys, "d8")
     assert cell["d8/exact"]["returns"] == ref["returns"] and cell["d8/exact"]["readout"] == "exact"
     # the read-out is really applied: 8 shots and the device model move the amplitude head's episodes
@@ -108,13 +111,22 @@ BAD = [
     ({"teacher_seeds": []}, "teacher_seeds must be a non-empty list"),
     ({"envs": ["NoSuchEnv-v9"]}, "NoSuchEnv-v9"),
     ({"shot": [8]}, "shot is not a robustness setting"),
+    ({1: "a", "foo": "b"}, "1, foo is not a robustness setting"),
+    ({"teacher_seeds": [0, 0]}, "teacher_seeds lists a value twice"),
+    ({"heads": ["angle", "angle"]}, "heads lists a value twice"),
+    ({"students": "/tmp/{foo}.pt"}, "is not a path template with {env}"),
+    ({"students": "/tmp/{env.pt"}, "is not a path template with {env}"),
+    ({"students": 123}, "students must be a path template, not 123"),
+    ({"out": None}, "out must be a path, not None"),
+    ({"seed": 2 ** 64}, "passes 9223372036854775807"),
+    ({"device_models": ["manila"]}, "has 5 qubits; the angle head's circuit needs 8"),
 ]
 
 
 @pytest.mark.parametrize("over, message", BAD, ids=[m for _, m in BAD])
 def test_a_bad_config_is_refused_naming_the_key(tmp_path, over, message):
     with pytest.raises(VkdError) as error:
-        rb.load_config(config(tmp_path, **over))
+        rb.load_config(config(tmp_path, over))
     assert message in str(error.value)
 
 
@@ -139,11 +151,69 @@ def test_missing_or_mismatched_students_and_bad_files_are_refused_before_any_cel
     assert not (tmp_path / "rob").exists()
 
 
+def test_a_noise_level_is_simulated_as_written_and_names_its_cell_exactly(tmp_path):
+    cfg = rb.load_config(config(tmp_path, noise=[0.1234567, 0.001, 0.0010000001]))
+    noisy = [s for s in rb.settings(cfg) if s.axis == "noise"]
+    assert [(s.name, s.noise) for s in noisy] == [
+        ("depol0.1234567", "depol=0.1234567,depol2=0.1234567"), ("depol0.001", "depol=0.001,depol2=0.001"),
+        ("depol0.0010000001", "depol=0.0010000001,depol2=0.0010000001")]
+    from vkd_policy.noise import NoiseModel
+
+    assert NoiseModel.parse(noisy[0].noise).depolarizing_1q == 0.1234567
+
+
+def test_a_folder_holding_other_or_damaged_results_is_refused_and_reported_by_name(tmp_path, capsys):
+    """check_done reads every result under `out`: one evaluated with another seed (even outside this grid's
+    cells), one of another kind, or one lacking a field the report reads is refused, naming the file; `vkd
+    report` names a damaged cell too, and warns when a folder mixes kinds."""
+    from vkd_train.cli.main import main
+
+    cfg = rb.load_config(config(tmp_path))
+    root = tmp_path / "rob"
+    good = {"kind": "robustness", "env": "cartpole", "teacher_seed": 3, "head": "angle", "returns": [1.0], "mean": 1.0,
+            "episodes": 2, "seed": 11, "wall_s": 1.0,
+            "setting": {"name": "exact", "axis": "exact", "shots": 0, "noise": "", "device_model": "", "depol": 0.0}}
+    cell = root / "cartpole/teacher3/angle/exact/result.json"
+    cell.parent.mkdir(parents=True)
+    cell.write_text(json.dumps(good))
+    rb.check_done(rb.grid(cfg), cfg, root)  # outside this grid, same protocol: fine
+    for bad, message in (({**good, "seed": 99}, "was evaluated otherwise: seed 99 (now 11)"),
+                         ({**good, "kind": "finetune"}, "is not a robustness result"),
+                         ({k: v for k, v in good.items() if k != "wall_s"}, "is not a complete robustness result"),
+                         ({**good, "mean": "abc"}, "is not a complete robustness result")):
+        cell.write_text(json.dumps(bad))
+        with pytest.raises(VkdError, match=re.escape(message)):
+            rb.check_done(rb.grid(cfg), cfg, root)
+        if "complete" in message:  # the report reads those fields too
+            assert main(["report", str(root), "--out", str(tmp_path / "rep")]) == 2
+            assert message in capsys.readouterr().err
+    cell.write_text("{not json")
+    with pytest.raises(VkdError, match="is not a readable result"):
+        rb.check_done(rb.grid(cfg), cfg, root)
+    # a cell of this grid whose setting or student differs
+    mine = root / "acrobot/teacher0/angle/exact/result.json"
+    mine.parent.mkdir(parents=True)
+    cell.unlink()
+    mine.write_text(json.dumps({**good, "env": "acrobot", "teacher_seed": 0, "student_sha256": "0" * 64}))
+    with pytest.raises(VkdError, match="student_sha256 '0000"):
+        rb.check_done(rb.grid(cfg), cfg, root)
+    # a folder that mixes a sweep's result with robustness cells: the report says what it leaves out
+    mine.unlink()
+    cell.write_text(json.dumps(good))
+    sweep_result = root / "cartpole/teacher1/d8/budgetfull/rep0/result.json"  # a real one, from the budget study
+    sweep_result.parent.mkdir(parents=True)
+    sweep_result.write_text((ROOT / "docs/results/raw/cartpole/teacher1/d8/budgetfull/rep0/result.json").read_text())
+    capsys.readouterr()
+    main(["report", str(root), "--out", str(tmp_path / "mixed")])
+    assert "1 vkd robustness results under" in capsys.readouterr().err
+
+
 def test_the_grid_runs_the_cheap_axes_first_and_the_reference_once_per_teacher(tmp_path):
     cfg = rb.load_config(config(tmp_path, teacher_seeds=[0, 1], shots=[1, 64], noise=[1.0e-3, "1e-2"]))
     cells = rb.grid(cfg)
     names = [c.setting for c in cells]
     assert names == sorted(names, key=["exact", "shots1", "shots64", "depol0.001", "depol0.01", "device-FakeTorino"].index)
+    assert len(set(names)) == 6
     assert [c.head for c in cells if c.head == "d8"] == ["d8", "d8"] and all(
         c.setting == "exact" for c in cells if c.head == "d8")
     assert len(cells) == 2 * (1 + 2 * 6)  # YAML's "1e-2" (a string) is taken as the number it spells

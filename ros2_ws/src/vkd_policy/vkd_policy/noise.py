@@ -558,7 +558,8 @@ def _channels(model, n: int, cdtype: torch.dtype, device) -> _Channels:
     if ch is None:
         if len(_CHANNELS) > 32:
             _CHANNELS.clear()
-        ch = _CHANNELS[key] = _Channels(model, cdtype, device)
+        with torch.inference_mode(False):  # normal tensors even when first built under inference mode: the
+            ch = _CHANNELS[key] = _Channels(model, cdtype, device)  # pull-back and training reuse them
     return ch
 
 
@@ -705,25 +706,32 @@ def heisenberg_expectations(kind: str, inputs: torch.Tensor, weights: torch.Tens
     in float64), without one per frame: the amplitude head's <Z_q> is x^T M_q x, the angle head's the
     contraction of its observable with the n single-qubit states of the embedding. No gradient (inference)."""
     n = _check(kind, inputs, weights)
+    if inputs.shape[0] == 0:
+        return torch.zeros(0, n, dtype=inputs.dtype, device=inputs.device)
+    if torch.is_inference_mode_enabled():  # autograd (the pull-back) cannot run there: the density matrix
+        p = readout_populations(noisy_populations(kind, inputs, weights, model), model)
+        return (p @ _signs(n, p)).to(inputs.dtype)
     with torch.no_grad():
         obs = _observables(kind, weights, model, n, inputs.device)
         x = inputs.detach().to(torch.float64)
         if kind == "amplitude":
-            z = ((x @ obs) * x).sum(-1).transpose(0, 1)  # [n, B, 2^n] -> [B, n]
-        else:
-            ch = _channels(model, n, torch.complex128, inputs.device)
-            embed = {"cdtype": torch.complex128, "real": torch.float64, "device": inputs.device, "ch": ch,
-                     "n1": ch.after_1q}
-            v = _embedded(x, embed)  # [B, n, 4]: real (RY, depolarising and damping keep vec(rho) real)
-            if bool((v.imag.abs() > 1e-12).any()):  # a channel that is not: the per-frame density matrix
-                p = readout_populations(noisy_populations(kind, x, weights.detach().to(torch.float64), model), model)
-                return (p @ _signs(n, p)).to(inputs.dtype)
-            u = v.real
-            rho = u[:, 0]  # the product state's vec(rho) [B, 4^n], then one matrix product (7x faster here
-            for q in range(1, n):  # than contracting the observable digit by digit)
-                rho = (rho[:, :, None] * u[:, q, None, :]).reshape(x.shape[0], -1)
-            z = rho @ obs.transpose(0, 1)
-    return z.to(inputs.dtype)
+            return ((x @ obs) * x).sum(-1).transpose(0, 1).to(inputs.dtype)  # [n, B, 2^n] -> [B, n]
+        ch = _channels(model, n, torch.complex128, inputs.device)
+        embed = {"cdtype": torch.complex128, "real": torch.float64, "device": inputs.device, "ch": ch, "n1": ch.after_1q}
+        outs = []
+        for start in range(0, x.shape[0], HEISENBERG_CHUNK):  # [chunk, 4^n] product states, ~34 MB at a time
+            # vec(rho) of each qubit after the embedding is real: RY and every channel allowed there (depolarising,
+            # amplitude and phase damping) are real in this basis (the per-wire tests with preparation channels)
+            u = _embedded(x[start:start + HEISENBERG_CHUNK], embed).real
+            rho = u[:, 0]  # the product state's vec(rho), then one matrix product (7x faster here than
+            for q in range(1, n):  # contracting the observable digit by digit)
+                rho = (rho[:, :, None] * u[:, q, None, :]).reshape(u.shape[0], -1)
+            outs.append(rho @ obs.transpose(0, 1))
+    return torch.cat(outs).to(inputs.dtype)
+
+
+#: Samples per pass of the angle head's shortcut (its product states are 4^8 float64 each)
+HEISENBERG_CHUNK = 64
 
 
 @functools.lru_cache(maxsize=64)
@@ -760,7 +768,9 @@ def readout_expectations(z: torch.Tensor, model: "NoiseModel | LocalNoiseModel")
 
 
 def _signs(n: int, like: torch.Tensor) -> torch.Tensor:
-    return fused.z_signs(n).to(dtype=like.dtype, device=like.device)
+    """(-1)^bit [2^n, n], a copy: fused's cached table may have been made under inference mode, and autograd
+    cannot save such a tensor for backward."""
+    return fused.z_signs(n).to(dtype=like.dtype, device=like.device, copy=True)
 
 
 def _generator(generator: torch.Generator | None, seed: int | None, device) -> torch.Generator | None:

@@ -25,6 +25,7 @@ import argparse
 import csv
 import functools
 import json
+import sys
 from collections import defaultdict
 from pathlib import Path
 
@@ -652,6 +653,12 @@ def run(args: argparse.Namespace) -> int:
         print(f"\nwrote {args.out}/report.md, finetune (.md, .csv) and finetune.png from {w['runs']} fine-tuning runs")
         return 0
     r = report(args.results_dir, args.out)
+    from vkd_train.learn import robustness
+
+    for count, what in ((len(collect_finetune(root)), "vkd finetune"), (len(robustness.collect(root)), "vkd robustness")):
+        if count:  # a folder that mixes kinds: those are not in these tables
+            print(f"note: {count} {what} results under {root} are not in this report; run `vkd report` on their own "
+                  "folder", file=sys.stderr)
     if r["table2"]:
         print(markdown_t2(r["table2"]))
         print()

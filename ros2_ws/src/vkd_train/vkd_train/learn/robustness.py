@@ -41,6 +41,7 @@ from vkd_env.errors import VkdError
 from vkd_train.learn import sweep
 
 FORMAT = "see configs/robustness.yaml for the format"
+MAX_SEED = 2 ** 63 - 1
 VQC_HEADS = ("angle", "amplitude")
 DEFAULTS = {"shots": [1, 8, 64, 512, 4096], "noise": [1.0e-3, 1.0e-2, 5.0e-2], "device_models": [],
             "reference": "d8", "episodes": 100, "seed": 2_000_000}
@@ -88,7 +89,7 @@ def settings(cfg: dict) -> list[Setting]:
     """The read-out settings, cheapest first: exact, shots, noise, device models."""
     out = [Setting("exact", "exact")]
     out += [Setting(f"shots{n}", "shots", shots=int(n)) for n in cfg["shots"]]
-    out += [Setting(f"depol{p:g}", "noise", noise=f"depol={p:g},depol2={p:g}", depol=p) for p in cfg["noise"]]
+    out += [Setting(f"depol{p!r}", "noise", noise=f"depol={p!r},depol2={p!r}", depol=p) for p in cfg["noise"]]
     out += [Setting(f"device-{d}", "device", device_model=d) for d in cfg["device_models"]]
     return out
 
@@ -109,7 +110,7 @@ def load_config(path: str | Path) -> dict:
     missing = [k for k in ("envs", "teacher_seeds", "heads", "students", "out") if k not in cfg]
     if missing:
         raise VkdError(f"{path} lacks {', '.join(missing)}", FORMAT)
-    unknown = sorted(set(cfg) - {"name", "envs", "teacher_seeds", "heads", "students", "out", *DEFAULTS})
+    unknown = sorted(map(str, set(cfg) - {"name", "envs", "teacher_seeds", "heads", "students", "out", *DEFAULTS}))
     if unknown:
         raise VkdError(f"{path}: {', '.join(unknown)} is not a robustness setting",
                        f"use only name, envs, teacher_seeds, heads, students, out, {', '.join(DEFAULTS)}")
@@ -138,14 +139,32 @@ def load_config(path: str | Path) -> dict:
         from vkd_policy import device
 
         cfg["device_models"] = [device.resolve(d) for d in cfg["device_models"]]  # unknown: names the ones there are
+        for name in cfg["device_models"]:  # a backend too small for a head: refused now, not when its cells come up
+            for head in cfg["heads"]:
+                device.check_fits(device.load_backend(name), head)
     for key in ("episodes", "seed"):
         v = cfg[key]
         if isinstance(v, bool) or not isinstance(v, int) or v < (1 if key == "episodes" else 0):
             raise VkdError(f"{path}: {key}={v!r} is not a{' positive' if key == 'episodes' else ' non-negative'} integer",
                            FORMAT)
-    for key in ("shots", "noise", "device_models"):
-        if len(set(cfg[key])) != len(cfg[key]):
+    if cfg["seed"] + cfg["episodes"] > MAX_SEED:
+        raise VkdError(f"{path}: seed {cfg['seed']} + {cfg['episodes']} episodes passes {MAX_SEED} (2^63 - 1: the shots' "
+                       "generator and the episodes take 64-bit seeds)", "use a smaller seed")
+    for key in ("envs", "teacher_seeds", "heads", "shots", "noise", "device_models"):
+        if len(set(map(str, cfg[key]))) != len(cfg[key]):
             raise VkdError(f"{path}: {key} lists a value twice", "list each once")
+    for key, fields in (("students", ("env", "teacher_seed", "head")), ("out", ())):
+        value = cfg[key]
+        if not isinstance(value, str) or not value.strip():
+            raise VkdError(f"{path}: {key} must be a path{' template' if fields else ''}, not {value!r}", FORMAT)
+        try:
+            value.format(**{f: 0 for f in fields})
+        except (KeyError, IndexError, ValueError) as error:
+            raise VkdError(f"{path}: {key} {value!r} is not a path template with {{env}}, {{teacher_seed}}, {{head}} "
+                           f"({type(error).__name__}: {error})" if fields else
+                           f"{path}: out {value!r} is not a plain path ({type(error).__name__}: {error})",
+                           "e.g. students: runs/budget/{env}/teacher{teacher_seed}/{head}/budgetfull/rep0/best.pt"
+                           if fields else "e.g. out: runs/robustness (no braces)") from None
     from vkd_env.envs import spec
 
     cfg["_env_ids"] = {e: spec(e).id for e in cfg["envs"]}  # an unknown env: refused here
@@ -187,24 +206,28 @@ def check_students(cells: list[Cell], cfg: dict) -> None:
                            f"{cfg['_env_ids'][c.env]}", "fix the `students` template")
 
 
-def check_done(done: list[Cell], cfg: dict, root: Path) -> None:
-    """The cells already there were evaluated as these would be (seed, episodes, the same student file):
-    a grid is never a mix of two protocols."""
+def check_done(cells: list[Cell], cfg: dict, root: Path) -> None:
+    """Every result already under ``root`` is a complete robustness result evaluated as this grid evaluates
+    (seed, episodes; for this grid's cells, the same student file and read-out): a folder never mixes two
+    protocols, and a damaged cell is named (remove it to redo it) instead of counting as done."""
     from vkd_train.bags.provenance import file_sha256
 
+    if not root.is_dir():
+        return
+    by_dir = {c.out(root): c for c in cells}
+    named = {s.name: s for s in settings(cfg)}
     shas: dict[Path, str] = {}
-    for c in done:
-        f = c.out(root) / "result.json"
-        try:
-            r = json.loads(f.read_text())
-        except (OSError, UnicodeDecodeError, ValueError) as error:
-            raise VkdError(f"{f} is not a readable result ({type(error).__name__}: {error})",
-                           "remove it (rerunning redoes its cell)") from None
-        path = student_of(c, cfg)
-        if path not in shas:
-            shas[path] = file_sha256(path)
-        got = {k: r.get(k) for k in ("seed", "episodes", "student_sha256")} if isinstance(r, dict) else {}
-        want = {"seed": cfg["seed"], "episodes": cfg["episodes"], "student_sha256": shas[path]}
+    for f in sorted(root.rglob("result.json")):
+        r = _load_result(f)
+        c = by_dir.get(f.parent)
+        want = {"seed": cfg["seed"], "episodes": cfg["episodes"]}
+        if c is not None:
+            path = student_of(c, cfg)
+            if path not in shas:
+                shas[path] = file_sha256(path)
+            want.update(student_sha256=shas[path], env=c.env, head=c.head, teacher_seed=c.teacher_seed,
+                        setting=named[c.setting].as_dict())
+        got = {k: r.get(k) for k in want}
         if got != want:
             diff = ", ".join(f"{k} {got.get(k)!r} (now {v!r})" for k, v in want.items() if got.get(k) != v)
             raise VkdError(f"{f} was evaluated otherwise: {diff}",
@@ -261,9 +284,10 @@ def run(args: argparse.Namespace) -> int:
     cells = grid(cfg)
     check_students(cells, cfg)
     todo = [c for c in cells if not (c.out(root) / "result.json").is_file()]
-    check_done([c for c in cells if c not in todo], cfg, root)
+    check_done(cells, cfg, root)
     print(f"[robustness] {len(cells)} cells in {root} ({len(settings(cfg))} read-outs x {len(cfg['envs'])} envs x "
-          f"{len(cfg['teacher_seeds'])} teachers x {len(cfg['heads'])} heads, plus the reference): "
+          f"{len(cfg['teacher_seeds'])} teachers x {len(cfg['heads'])} heads"
+          f"{', plus the reference ' + cfg['reference'] if cfg['reference'] else ''}): "
           f"{len(cells) - len(todo)} done, {len(todo)} to run ({args.executor}, {args.jobs} jobs)", flush=True)
     root.mkdir(parents=True, exist_ok=True)
     (root / "robustness.yaml").write_text(yaml.safe_dump({k: v for k, v in cfg.items() if not k.startswith("_")},
@@ -280,29 +304,40 @@ def is_result(r) -> bool:
     return isinstance(r, dict) and r.get("kind") == "robustness"
 
 
+def _load_result(f: Path) -> dict:
+    """One robustness result.json, checked for every field the report reads (a VkdError names the file)."""
+    fix = "remove it (rerunning `vkd robustness` redoes its cell)"
+    try:
+        r = json.loads(f.read_text())
+    except (OSError, UnicodeDecodeError, ValueError) as error:
+        raise VkdError(f"{f} is not a readable result ({type(error).__name__}: {error})", fix) from None
+    if not is_result(r):
+        raise VkdError(f"{f} is not a robustness result", f"{fix}; keep only `vkd robustness` cells in its folder")
+    s = r.get("setting")
+    number = (int, float)
+    ok = (all(k in r for k in ("env", "teacher_seed", "head", "returns", "mean", "episodes", "seed", "wall_s"))
+          and isinstance(s, dict) and s.get("axis") in ("exact", "shots", "noise", "device")
+          and isinstance(s.get("name"), str) and isinstance(s.get("shots"), int) and isinstance(s.get("depol"), number)
+          and isinstance(s.get("device_model"), str) and isinstance(r["returns"], list) and r["returns"]
+          and all(isinstance(v, number) and not isinstance(v, bool) for v in [*r["returns"], r["mean"], r["wall_s"]])
+          and isinstance(r["episodes"], int) and isinstance(r["seed"], int) and isinstance(r["teacher_seed"], int)
+          and isinstance(r["env"], str) and isinstance(r["head"], str))
+    if not ok:
+        raise VkdError(f"{f} is not a complete robustness result", fix)
+    return r
+
+
 def collect(root: Path) -> list[dict]:
     """Every robustness result under ``root`` (a damaged one: a VkdError naming the file)."""
     rows = []
-    need = ("env", "teacher_seed", "head", "setting", "returns", "mean")
     for f in sorted(root.rglob("result.json")):
         try:
             r = json.loads(f.read_text())
-        except (OSError, UnicodeDecodeError, ValueError) as error:
-            raise VkdError(f"{f} is not a readable result ({type(error).__name__}: {error})",
-                           "remove it (rerunning `vkd robustness` redoes its cell)") from None
-        if not is_result(r):
-            continue
-        if any(k not in r for k in need) or not isinstance(r["setting"], dict) or \
-                any(k not in r["setting"] for k in ("name", "axis", "shots", "depol", "device_model")):
-            raise VkdError(f"{f} is not a complete robustness result", "remove it (rerunning `vkd robustness` redoes its cell)")
-        rows.append({**r, "file": str(f)})
+        except (OSError, UnicodeDecodeError, ValueError):
+            _load_result(f)  # unreadable: a VkdError naming it
+        if is_result(r):
+            rows.append({**_load_result(f), "file": str(f)})
     return rows
-
-
-def _x(setting: dict, axis: str) -> float:
-    if axis == "shots":
-        return math.inf if setting["axis"] == "exact" else float(setting["shots"])
-    return 0.0 if setting["axis"] == "exact" else float(setting["depol"])
 
 
 def _order(name: str, rows: list[dict]):

@@ -380,7 +380,7 @@ def _setting_label(t: dict) -> str:
     if t["axis"] == "exact":
         return "exact ⟨Z⟩ (∞ shots, no noise)"
     if t["axis"] == "shots":
-        return f"{t['shots']} shots"
+        return f"{t['shots']} shot{'' if t['shots'] == 1 else 's'}"
     if t["axis"] == "noise":
         return f"depolarising {t['depol']:g}"
     return f"{t['device_model']} (fast route)"

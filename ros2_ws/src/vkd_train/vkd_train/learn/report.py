@@ -639,26 +639,15 @@ def finetune_figure(rows: list[dict], path: Path) -> None:
 
 def run(args: argparse.Namespace) -> int:
     root = Path(args.results_dir)
-    if root.is_dir() and not collect(root) and not collect_finetune(root):
-        from vkd_train.learn import robustness
-
-        if robustness.collect(root):  # a folder of `vkd robustness` cells
-            w = robustness.report(root, Path(args.out))
-            print(w["markdown"])
-            print(f"\nwrote {args.out}/report.md, robustness (.md, .csv) and robustness.png from {w['cells']} cells")
-            return 0
     if root.is_dir() and not collect(root) and collect_finetune(root):  # a folder of `vkd finetune` runs
         w = finetune_report(root, Path(args.out))
         print(w["markdown"])
         print(f"\nwrote {args.out}/report.md, finetune (.md, .csv) and finetune.png from {w['runs']} fine-tuning runs")
         return 0
     r = report(args.results_dir, args.out)
-    from vkd_train.learn import robustness
-
-    for count, what in ((len(collect_finetune(root)), "vkd finetune"), (len(robustness.collect(root)), "vkd robustness")):
-        if count:  # a folder that mixes kinds: those are not in these tables
-            print(f"note: {count} {what} results under {root} are not in this report; run `vkd report` on their own "
-                  "folder", file=sys.stderr)
+    if root.is_dir() and collect_finetune(root):  # a folder that mixes kinds: those are not in these tables
+        print(f"note: {len(collect_finetune(root))} vkd finetune results under {root} are not in this report; run "
+              "`vkd report` on their own folder", file=sys.stderr)
     if r["table2"]:
         print(markdown_t2(r["table2"]))
         print()

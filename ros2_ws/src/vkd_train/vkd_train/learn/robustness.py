@@ -27,9 +27,8 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
-import time
+import sys
 from collections import defaultdict
 from dataclasses import dataclass
 from pathlib import Path
@@ -463,6 +462,25 @@ def figure(tab: list[dict], path: Path) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def run_report(args: argparse.Namespace) -> int:
+    """``vkd report``: a folder of robustness cells gets this report; any other folder the sweep/fine-tuning
+    one (:func:`vkd_train.learn.report.run`), with a note when robustness cells sit beside its results."""
+    from vkd_train.learn import report as sweep_report
+
+    root = Path(args.results_dir)
+    cells = collect(root) if root.is_dir() else []
+    if cells and not sweep_report.collect(root) and not sweep_report.collect_finetune(root):
+        w = report(root, Path(args.out))
+        print(w["markdown"])
+        print(f"\nwrote {args.out}/report.md, robustness (.md, .csv) and robustness.png from {w['cells']} cells")
+        return 0
+    code = sweep_report.run(args)
+    if cells:  # a folder that mixes kinds: those are not in these tables
+        print(f"note: {len(cells)} vkd robustness results under {root} are not in this report; run `vkd report` on "
+              "their own folder", file=sys.stderr)
+    return code
 
 
 def report(root: Path, out: Path) -> dict:

@@ -607,19 +607,68 @@ def _embedded(x: torch.Tensor, plan: dict) -> torch.Tensor:
     return (emb @ e0[:, None])[..., 0]
 
 
+def _embedding_plan(model, n: int, device) -> dict:
+    """What :func:`_embedded` needs of a plan (the channels only), in float64: no weights, no ring."""
+    ch = _channels(model, n, torch.complex128, device)
+    return {"cdtype": torch.complex128, "real": torch.float64, "device": device, "ch": ch, "n1": ch.after_1q}
+
+
+def _product(v: torch.Tensor) -> torch.Tensor:
+    """n single-qubit vec(rho) [b, n, 4] -> their product state's vec(rho) [b, 4^n] (qubit 0 the first digit)."""
+    rho = v[:, 0]
+    for q in range(1, v.shape[1]):
+        rho = (rho[:, :, None] * v[:, q, None, :]).reshape(v.shape[0], -1)
+    return rho
+
+
+def _interleaved(m: torch.Tensor, n: int) -> torch.Tensor:
+    """Matrices [b, 2^n, 2^n] (rows x cols) -> vec [b, 4^n] in the interleaved layout (row bit, column bit)."""
+    m = m.reshape(m.shape[0], *([2] * (2 * n)))
+    return m.permute(0, *[a for q in range(n) for a in (1 + q, 1 + n + q)]).reshape(m.shape[0], 4 ** n)
+
+
+def _start_to_z(rho: torch.Tensor, plan: dict, model) -> torch.Tensor:
+    """vec(rho) [b, 4^n] where the pulled-back map starts (the angle head: before layer 1) -> the read-out <Z>
+    [b, n]: layer 1 on a general state for the angle head (in the forward pass it acts on the product's
+    factors), the ring, the populations tail, the readout confusion."""
+    n = plan["n"]
+    if plan["kind"] == "angle":
+        for q in range(n):
+            rho = _apply(rho, plan["layer1"][q], q, n, 1)
+    p = readout_populations(_evolve_rho(rho, plan), model)
+    return p @ _signs(n, p)
+
+
+def _density_matrix_z(kind: str, inputs: torch.Tensor, weights: torch.Tensor, model) -> torch.Tensor:
+    """Noisy <Z> [B, n] through every sample's density matrix (differentiable), then the readout confusion."""
+    p = readout_populations(noisy_populations(kind, inputs, weights, model), model)
+    return (p @ _signs(weights.shape[1], p)).to(inputs.dtype)
+
+
+def _shot_estimate(populations: torch.Tensor, shots: int, generator, n: int) -> torch.Tensor:
+    """<Z_q> [B, n] float64 as the mean of (-1)^bit_q over ``shots`` joint draws from measured populations."""
+    counts = draw_counts(populations, shots, generator).to(torch.float64)
+    return (counts @ _signs(n, counts)) / shots
+
+
+class _one_thread:
+    """torch on one thread inside (restored after): mid-sized ops stall on 2 busy cores with more."""
+
+    def __enter__(self):
+        self.threads = torch.get_num_threads()
+        torch.set_num_threads(1)
+
+    def __exit__(self, *exc):
+        torch.set_num_threads(self.threads)
+
+
 def _initial(x: torch.Tensor, plan: dict) -> torch.Tensor:
     """vec(rho) [b, 4^n] where the ring starts: the angle head's product state after layer 1's 1-qubit
     gates, the amplitude head's prepared state (its layer 1 is folded into the ring)."""
-    n, b = plan["n"], x.shape[0]
     if plan["kind"] == "angle":
-        v = (plan["layer1"] @ _embedded(x, plan)[..., None])[..., 0]  # [b, n, 4]
-        rho = v[:, 0]
-        for q in range(1, n):
-            rho = (rho[:, :, None] * v[:, q, None, :]).reshape(b, -1)
-        return rho
+        return _product((plan["layer1"] @ _embedded(x, plan)[..., None])[..., 0])  # layer 1 on each factor
     xs = x.to(plan["real"])
-    rho = (xs[:, :, None] * xs[:, None, :]).reshape(b, *([2] * (2 * n)))
-    return rho.permute(0, *[a for q in range(n) for a in (1 + q, 1 + n + q)]).reshape(b, 4 ** n).to(plan["cdtype"])
+    return _interleaved(xs[:, :, None] * xs[:, None, :], plan["n"]).to(plan["cdtype"])
 
 
 def _evolve_rho(rho: torch.Tensor, plan: dict) -> torch.Tensor:
@@ -670,12 +719,8 @@ def _observables(kind: str, weights: torch.Tensor, model, n: int, device) -> tor
     found = _OBSERVABLES.get(key)
     if found is not None:
         return found
-    threads = torch.get_num_threads()  # one thread: many mid-sized ops, which stall on 2 busy cores (0.9 s -> 11.6 s
-    torch.set_num_threads(1)           # measured for the amplitude head with 2 threads)
-    try:
+    with _one_thread():  # 0.9 s; 11.6 s measured for the amplitude head on 2 threads of 2 busy cores
         found = _pull_back(kind, w.to(device), model, n, device)
-    finally:
-        torch.set_num_threads(threads)
     if len(_OBSERVABLES) >= 4:  # an amplitude entry is 19 MB
         _OBSERVABLES.clear()
     _OBSERVABLES[key] = found
@@ -686,11 +731,7 @@ def _pull_back(kind: str, w: torch.Tensor, model, n: int, device) -> torch.Tenso
     with torch.enable_grad():
         plan = _plan(kind, w, model, n, torch.float64, device)
         start = torch.zeros(1, 4 ** n, dtype=torch.float64, device=device, requires_grad=True)
-        rho = start.to(plan["cdtype"])
-        if kind == "angle":  # layer 1 on a general state (in the forward pass it acts on the product's factors)
-            for q in range(n):
-                rho = _apply(rho, plan["layer1"][q], q, n, 1)
-        z = readout_populations(_evolve_rho(rho, plan), model) @ _signs(n, start)
+        z = _start_to_z(start.to(plan["cdtype"]), plan, model)
         rows = [torch.autograd.grad(z[0, q], start, retain_graph=q < n - 1)[0][0] for q in range(n)]
     found = torch.stack(rows)
     if kind == "amplitude":  # as a quadratic form on the amplitudes: [n, 2^n, 2^n], rows x cols, symmetrised
@@ -709,24 +750,19 @@ def heisenberg_expectations(kind: str, inputs: torch.Tensor, weights: torch.Tens
     if inputs.shape[0] == 0:
         return torch.zeros(0, n, dtype=inputs.dtype, device=inputs.device)
     if torch.is_inference_mode_enabled():  # autograd (the pull-back) cannot run there: the density matrix
-        p = readout_populations(noisy_populations(kind, inputs, weights, model), model)
-        return (p @ _signs(n, p)).to(inputs.dtype)
+        return _density_matrix_z(kind, inputs, weights, model)
     with torch.no_grad():
         obs = _observables(kind, weights, model, n, inputs.device)
         x = inputs.detach().to(torch.float64)
         if kind == "amplitude":
             return ((x @ obs) * x).sum(-1).transpose(0, 1).to(inputs.dtype)  # [n, B, 2^n] -> [B, n]
-        ch = _channels(model, n, torch.complex128, inputs.device)
-        embed = {"cdtype": torch.complex128, "real": torch.float64, "device": inputs.device, "ch": ch, "n1": ch.after_1q}
+        embed = _embedding_plan(model, n, inputs.device)
         outs = []
         for start in range(0, x.shape[0], HEISENBERG_CHUNK):  # [chunk, 4^n] product states, ~34 MB at a time
             # vec(rho) of each qubit after the embedding is real: RY and every channel allowed there (depolarising,
-            # amplitude and phase damping) are real in this basis (the per-wire tests with preparation channels)
-            u = _embedded(x[start:start + HEISENBERG_CHUNK], embed).real
-            rho = u[:, 0]  # the product state's vec(rho), then one matrix product (7x faster here than
-            for q in range(1, n):  # contracting the observable digit by digit)
-                rho = (rho[:, :, None] * u[:, q, None, :]).reshape(u.shape[0], -1)
-            outs.append(rho @ obs.transpose(0, 1))
+            # amplitude and phase damping) are real in this basis (the per-wire tests with preparation channels);
+            # the product state, then one matrix product (7x faster here than contracting digit by digit)
+            outs.append(_product(_embedded(x[start:start + HEISENBERG_CHUNK], embed).real) @ obs.transpose(0, 1))
     return torch.cat(outs).to(inputs.dtype)
 
 
@@ -867,13 +903,11 @@ def expectations(kind: str, inputs: torch.Tensor, weights: torch.Tensor, shots: 
             return readout_expectations(exact(kind, inputs, weights), noise)
         if not torch.is_grad_enabled() or not (inputs.requires_grad or weights.requires_grad):
             return heisenberg_expectations(kind, inputs, weights, noise)
-        p = readout_populations(noisy_populations(kind, inputs, weights, noise), noise)
-        return (p @ _signs(n, p)).to(inputs.dtype)
+        return _density_matrix_z(kind, inputs, weights, noise)
     shots = _shots(shots)
     g = _generator(generator, seed, inputs.device)
-    counts = draw_counts(measured_populations(kind, inputs, weights, noise), shots, g).to(torch.float64)
     # mean of (-1)^bit_q over the shots = sum over basis states of count * z_q / shots
-    return ((counts @ _signs(n, counts)) / shots).to(inputs.dtype)
+    return _shot_estimate(measured_populations(kind, inputs, weights, noise), shots, g, n).to(inputs.dtype)
 
 
 # ----------------------------------------------------------------------------- training through the read-out
@@ -883,16 +917,10 @@ def _aggregate(kind: str, x: torch.Tensor, g: torch.Tensor, plan: dict, chunk: i
     map starts (amplitude: x_b x_b^T; angle: the embedding's product state, before layer 1)."""
     n = plan["n"]
     if kind == "amplitude":
-        m = torch.stack([(x * g[:, q:q + 1]).transpose(0, 1) @ x for q in range(n)])  # [n, 2^n, 2^n]
-        m = m.reshape(n, *([2] * (2 * n))).permute(0, *[a for q in range(n) for a in (1 + q, 1 + n + q)])
-        return m.reshape(n, 4 ** n).to(plan["cdtype"])
+        return _interleaved(torch.stack([(x * g[:, q:q + 1]).transpose(0, 1) @ x for q in range(n)]), n).to(plan["cdtype"])
     out = torch.zeros(n, 4 ** n, dtype=torch.float64, device=x.device)
     for start in range(0, x.shape[0], chunk):
-        u = _embedded(x[start:start + chunk], plan).real
-        rho = u[:, 0]
-        for q in range(1, n):
-            rho = (rho[:, :, None] * u[:, q, None, :]).reshape(u.shape[0], -1)
-        out += g[start:start + chunk].transpose(0, 1) @ rho
+        out += g[start:start + chunk].transpose(0, 1) @ _product(_embedded(x[start:start + chunk], plan).real)
     return out.to(plan["cdtype"])
 
 
@@ -911,8 +939,8 @@ class _NoisyZ(torch.autograd.Function):
         ctx.save_for_backward(inputs, weights)
         if shots is None:
             return heisenberg_expectations(kind, inputs, weights, model)
-        counts = draw_counts(measured_populations(kind, inputs, weights, model), shots, generator).to(torch.float64)
-        return ((counts @ _signs(weights.shape[1], counts)) / shots).to(inputs.dtype)
+        return _shot_estimate(measured_populations(kind, inputs, weights, model), shots, generator,
+                              weights.shape[1]).to(inputs.dtype)
 
     @staticmethod
     def backward(ctx, grad):
@@ -922,10 +950,7 @@ class _NoisyZ(torch.autograd.Function):
         g = grad.detach().to(torch.float64)
         x = inputs.detach().to(torch.float64)
         grad_x = grad_w = None
-        threads = torch.get_num_threads()
-        torch.set_num_threads(1)  # as the pull-back: mid-sized ops that stall on 2 busy cores
-        try:
-            with torch.enable_grad():
+        with _one_thread(), torch.enable_grad():  # one thread, as the pull-back
                 if ctx.needs_input_grad[1]:
                     w = weights.detach().to(torch.float64).requires_grad_(True)
                     plan = _plan(kind, w, model, n, torch.float64, inputs.device)
@@ -933,12 +958,7 @@ class _NoisyZ(torch.autograd.Function):
                         rho_bar = _aggregate(kind, x, g, plan)
                     total = torch.zeros((), dtype=torch.float64, device=inputs.device)
                     for q in range(n):  # one state at a time: the graph of one 4^n density matrix in memory
-                        rho = rho_bar[q:q + 1]
-                        if kind == "angle":
-                            for k in range(n):
-                                rho = _apply(rho, plan["layer1"][k], k, n, 1)
-                        z = readout_populations(_evolve_rho(rho, plan), model) @ _signs(n, w)
-                        total = total + z[0, q]
+                        total = total + _start_to_z(rho_bar[q:q + 1], plan, model)[0, q]
                     grad_w = torch.autograd.grad(total, w)[0].to(weights.dtype)
                 if ctx.needs_input_grad[0]:
                     obs = _observables(kind, weights, model, n, inputs.device)
@@ -946,16 +966,9 @@ class _NoisyZ(torch.autograd.Function):
                         grad_x = 2 * sum((x @ obs[q]) * g[:, q:q + 1] for q in range(n))
                     else:
                         xg = x.clone().requires_grad_(True)
-                        ch = _channels(model, n, torch.complex128, inputs.device)
-                        u = _embedded(xg, {"cdtype": torch.complex128, "real": torch.float64, "device": inputs.device,
-                                           "ch": ch, "n1": ch.after_1q}).real
-                        rho = u[:, 0]
-                        for q in range(1, n):
-                            rho = (rho[:, :, None] * u[:, q, None, :]).reshape(x.shape[0], -1)
+                        rho = _product(_embedded(xg, _embedding_plan(model, n, inputs.device)).real)
                         grad_x = torch.autograd.grad(rho @ obs.transpose(0, 1), xg, g)[0]
                     grad_x = grad_x.to(inputs.dtype)
-        finally:
-            torch.set_num_threads(threads)
         return grad_x, grad_w, None, None, None, None
 
 
@@ -974,8 +987,7 @@ def train_expectations(kind: str, inputs: torch.Tensor, weights: torch.Tensor, s
     z = readout_expectations(exact(kind, inputs, weights), noise)  # differentiable (the fused path)
     if shots is None:
         return z
-    counts = draw_counts(measured_populations(kind, inputs, weights, noise), _shots(shots), generator).to(torch.float64)
-    est = ((counts @ _signs(n, counts)) / shots).to(z.dtype)
+    est = _shot_estimate(measured_populations(kind, inputs, weights, noise), _shots(shots), generator, n).to(z.dtype)
     return est + (z - z.detach())
 
 

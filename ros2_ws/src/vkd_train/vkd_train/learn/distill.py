@@ -148,7 +148,7 @@ def distill(cfg: dict, progress: bool = True) -> dict:
     n_actions = data.n_actions
     head = make_head(cfg["head"], n_actions, backend=cfg["backend"])
     quantum = cfg["head"] in QUANTUM
-    readout = _configure_readout(head, cfg, quantum)
+    readout = _configure_readout(head, cfg)
     lr = cfg["lr"] if cfg["lr"] is not None else DEFAULT_LR["classical"]
     lr_circuit = cfg.get("lr_circuit") if cfg.get("lr_circuit") is not None else DEFAULT_LR["quantum"]
     if cfg["head"] == "angle":
@@ -253,23 +253,28 @@ def distill(cfg: dict, progress: bool = True) -> dict:
     return result
 
 
-def _readout_of(cfg: dict) -> tuple[int, str, str]:
-    return int(cfg.get("shots") or 0), str(cfg.get("noise") or ""), str(cfg.get("device_model") or "")
+def _readout(cfg: dict) -> tuple[int, str, str] | None:
+    """The config's read-out (shots, noise, device_model), checked; None when none is set. A bad value, or one
+    set for a classical head, is a VkdError."""
+    from vkd_policy.readout import check_readout
 
-
-def _configure_readout(head, cfg: dict, quantum: bool) -> str:
-    """Noise-aware distillation: the VQC head trains and is evaluated with this read-out (shots drawn from a
-    generator seeded ``seed``); "exact" when none is set. A classical head with one set is refused."""
-    from vkd_policy.readout import check_readout, configure_readout
-
-    shots, noise, device_model = _readout_of(cfg)
+    shots, noise, device_model = int(cfg.get("shots") or 0), str(cfg.get("noise") or ""), str(cfg.get("device_model") or "")
     check_readout(shots, noise, device_model)
     if not (shots or noise.strip() or device_model.strip()):
-        return "exact"
-    if not quantum:
+        return None
+    if cfg["head"] not in QUANTUM:
         raise VkdError(f"--shots/--noise/--device-model are a VQC head's read-out; {cfg['head']} is classical",
                        "distil an angle or amplitude head with them, or leave them out")
-    return configure_readout(head, shots, noise, device_model, cfg["seed"])
+    return shots, noise, device_model
+
+
+def _configure_readout(head, cfg: dict) -> str:
+    """Noise-aware distillation: the VQC head trains and is evaluated with this read-out (shots drawn from a
+    generator seeded ``seed``); "exact" when none is set."""
+    from vkd_policy.readout import configure_readout
+
+    readout = _readout(cfg)
+    return "exact" if readout is None else configure_readout(head, *readout, cfg["seed"])
 
 
 def config_from_args(args: argparse.Namespace) -> dict:
@@ -292,13 +297,7 @@ def run(args: argparse.Namespace) -> int:
         raise VkdError("--epochs, --eval-every, --batch-size and --eval-episodes must be positive")
     if cfg["temperature"] <= 0 or not math.isfinite(cfg["temperature"]):
         raise VkdError(f"--temperature must be positive, got {cfg['temperature']}")
-    from vkd_policy.readout import check_readout
-
-    shots, noise, device_model = _readout_of(cfg)
-    check_readout(shots, noise, device_model)  # a bad read-out: refused before the bag is read
-    if (shots or noise.strip() or device_model.strip()) and args.head not in QUANTUM:
-        raise VkdError(f"--shots/--noise/--device-model are a VQC head's read-out; {args.head} is classical",
-                       "distil an angle or amplitude head with them, or leave them out")
+    _readout(cfg)  # a bad read-out, or one for a classical head: refused before the bag is read
     r = distill(cfg)
     print(f"{r['head']} on {r['env']}: selected {r['selected']:.1f} (final {r['final']:.1f}, best {r['best']:.1f} at "
           f"epoch {r['best_epoch']}, drift {r['drift']:.1f}); {r['head_parameters']} head parameters "

@@ -422,13 +422,13 @@ def figure(tab: list[dict], path: Path) -> None:
         for j, axis in enumerate(("shots", "noise")):
             ax = axes[i][j]
             for head in vqc:
-                pts = sorted([t for t in rows if t["head"] == head and t["axis"] in ("exact", axis)],
-                             key=lambda t: (inf_x if t["axis"] == "exact" else t["shots"]) if axis == "shots"
-                             else (0.0 if t["axis"] == "exact" else t["depol"]))
-                if axis == "shots":
-                    xs = [inf_x if t["axis"] == "exact" else t["shots"] for t in pts]
-                else:
-                    xs = [0.0 if t["axis"] == "exact" else t["depol"] for t in pts]
+                def x_of(t):  # the exact read-out: infinite shots (drawn at inf_x), no noise (0)
+                    if t["axis"] == "exact":
+                        return inf_x if axis == "shots" else 0.0
+                    return t["shots"] if axis == "shots" else t["depol"]
+
+                pts = sorted([t for t in rows if t["head"] == head and t["axis"] in ("exact", axis)], key=x_of)
+                xs = [x_of(t) for t in pts]
                 line = ax.plot(xs, [t["mean"] for t in pts], marker="o", label=LABELS[head])[0]
                 if not any(np.isnan(t["ci_low"]) for t in pts):
                     ax.fill_between(xs, [t["ci_low"] for t in pts], [t["ci_high"] for t in pts], alpha=0.2,

@@ -414,3 +414,56 @@ def test_signal_bursts_end_the_player_cleanly(procs, bag, tmp_path, how):
     for bad in ("Traceback", "KeyboardInterrupt", "FATAL", "ExternalShutdown"):
         assert bad not in out, out
     assert "interrupted after publishing 1 of 200 observations; no head answered" in out, out
+
+
+# ------------------------------------------------------------------ a clean-up that never ends
+STUCK_NODE = r"""
+import sys, time
+from rclpy.node import Node
+from vkd_env import spin
+
+spin.STOP_GRACE_S = 2.0
+
+
+class Stuck(Node):
+    def __init__(self):
+        super().__init__("vkd_test_stuck")
+
+    def close(self):
+        print("closing", flush=True)
+        time.sleep(3600)  # a clean-up that never returns (the rare shutdown hang of issues 13/18)
+
+
+finish = None
+if sys.argv[1] == "finish":  # a node with a clean-up of its own: stacks, but never cut short
+    def finish(node, stop):
+        print("closing", flush=True)
+        time.sleep(5)
+        print("finished", flush=True)
+        return 0
+print("ready", flush=True)
+sys.exit(spin.run_node("stuck", Stuck, [], finish=finish))
+"""
+
+
+@pytest.mark.parametrize("kind", ["close", "finish"])
+def test_a_clean_up_that_hangs_after_a_signal_dumps_every_stack_and_only_a_node_with_nothing_to_save_exits(
+        tmp_path, kind):
+    log = tmp_path / "stuck.log"
+    with open(log, "w") as out:
+        proc = subprocess.Popen([sys.executable, "-c", STUCK_NODE, kind], stdout=out, stderr=subprocess.STDOUT,
+                                stdin=subprocess.DEVNULL)
+    try:
+        wait_for(lambda: "ready" in log.read_text() or proc.poll() is not None, 60, what="the node up")
+        proc.send_signal(signal.SIGINT)
+        code = proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    text = log.read_text()
+    assert "closing" in text, text
+    assert "Timeout (0:00:02)!" in text and "most recent call first" in text, text  # every thread's stack
+    if kind == "close":
+        assert code == 1 and "in close" in text, (code, text)
+    else:
+        assert code == 0 and "finished" in text, (code, text)

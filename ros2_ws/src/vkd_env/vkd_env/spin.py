@@ -8,6 +8,7 @@ with exit code 0 and no traceback, and runs its own clean-up.
 from __future__ import annotations
 
 import difflib
+import faulthandler
 import os
 import re
 import signal
@@ -85,13 +86,61 @@ def init_with_stop_flag(args: list[str] | None = None) -> threading.Event:
 
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, request_stop)
+    _watch_stop_signals(stop)
     return stop
+
+
+#: Seconds a node may take, after SIGINT/SIGTERM, to finish its clean-up and exit. Past them every
+#: thread's Python stack is written to stderr (faulthandler, which needs neither the GIL nor the main
+#: thread), and a node with nothing of its own to save exits with code 1 instead of hanging.
+STOP_GRACE_S = 15.0
+_WATCH: dict = {"exit": True}
+
+
+def _watch_stop_signals(stop: threading.Event) -> None:
+    """Set ``stop`` from a thread of its own as soon as SIGINT/SIGTERM arrives, and arm the grace timer.
+
+    Python runs a signal handler on the main thread between two bytecodes, so a main thread blocked in C
+    (an executor's wait, a DDS call) would not even see the stop. The C-level handler also writes the
+    signal's number to the wakeup fd at once; this thread reads it."""
+    read_fd, write_fd = os.pipe()
+    os.set_blocking(write_fd, False)
+    signal.set_wakeup_fd(write_fd, warn_on_full_buffer=False)
+
+    def watch() -> None:
+        while True:
+            try:
+                data = os.read(read_fd, 64)
+            except OSError:
+                return
+            if not data:
+                return
+            if signal.SIGINT in data or signal.SIGTERM in data:
+                stop.set()
+                faulthandler.dump_traceback_later(STOP_GRACE_S, exit=_WATCH["exit"], file=sys.stderr)
+                return
+
+    threading.Thread(target=watch, name="vkd-stop-watch", daemon=True).start()
 
 
 def ignore_stop_signals() -> None:
     """SIGINT and SIGTERM are ignored from now on (the process is about to exit with its own code)."""
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, signal.SIG_IGN)
+    faulthandler.cancel_dump_traceback_later()
+
+
+def release_executor(node) -> None:
+    """Detach ``node`` from its executor before the node is destroyed: the executor clears the callbacks it
+    set on the node's subscriptions (the EventsExecutor registers one per subscription with the DDS
+    reader), so no incoming message reaches a subscription being torn down."""
+    executor = getattr(node, "_vkd_executor", None)
+    if executor is not None:
+        node._vkd_executor = None
+        try:
+            executor.shutdown(timeout_sec=STOP_GRACE_S)
+        except Exception:  # noqa: BLE001 - the context may already be shut down; nothing is left to clear
+            pass
 
 
 #: How to remap, for a bad ``-r`` rule or a node its remapped names cannot create.
@@ -255,6 +304,7 @@ def run_node(name: str, make: Callable, args: list[str] | None = None, serve: Ca
     from rclpy.exceptions import NameValidationException
     from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 
+    _WATCH["exit"] = finish is None  # a node with a clean-up of its own (a bag to close) is never cut short
     node = None
     try:
         try:
@@ -286,6 +336,7 @@ def run_node(name: str, make: Callable, args: list[str] | None = None, serve: Ca
             code = finish(node, stop)
         elif callable(getattr(node, "close", None)):
             node.close()
+        release_executor(node)
         node.destroy_node()
         rclpy.try_shutdown()
         ignore_stop_signals()

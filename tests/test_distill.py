@@ -115,6 +115,38 @@ def test_distillation_learns_and_best_pt_is_the_best_evaluation_s_checkpoint(bag
 
 @pytest.mark.ros
 @pytest.mark.slow
+def test_init_starts_from_a_heads_weights_and_refuses_one_that_does_not_fit(bag, tmp_path):
+    """--init: with learning rates of 1e-300 (no step moves a weight) the head that comes out is the one that went
+    in (the angle head: circuit, read-out and bottleneck); without --init it is not. A head of
+    another kind, or of another task, is refused by name (exit 2, no traceback, nothing written)."""
+    from vkd_policy import checkpoint
+
+    path, _teacher = bag
+    frozen = ("--epochs", "1", "--lr", "1e-300", "--lr-circuit", "1e-300")
+    for head in ("angle",):
+        _distill(path, tmp_path / f"{head}-base", head, seed=1, extra=("--epochs", "1"))
+        start = tmp_path / f"{head}-base" / "final.pt"
+        again = _distill(path, tmp_path / f"{head}-again", head, seed=2, extra=(*frozen, "--init", str(start)))
+        fresh = _distill(path, tmp_path / f"{head}-fresh", head, seed=2, extra=frozen)
+        assert again["config"]["init"] == str(start)
+        before = checkpoint.load(start).head
+        after = checkpoint.load(tmp_path / f"{head}-again" / "final.pt").head
+        other = checkpoint.load(tmp_path / f"{head}-fresh" / "final.pt").head
+        assert before.keys() == after.keys()
+        assert all(torch.equal(before[k], after[k]) for k in before), head
+        assert not all(torch.equal(before[k], other[k]) for k in before), head
+    other_task = make_models(tmp_path / "cart", env="cartpole", heads=("angle",)) / "models/heads/cartpole_seed0_angle.pt"
+    for start, message in ((tmp_path / "angle-base" / "final.pt", "holds a 'angle' head, not 'amplitude'"),
+                           (other_task, "--init"), (tmp_path / "missing.pt", "does not exist")):
+        kind = "amplitude" if "'amplitude'" in message else "angle"
+        done = subprocess.run([VKD, "distill", "--bag", str(path), "--head", kind, "--epochs", "1", "--init", str(start),
+                               "--out", str(tmp_path / "x")], capture_output=True, text=True, timeout=300)
+        assert done.returncode == 2 and message in done.stderr and "Traceback" not in done.stderr, done.stderr
+        assert not (tmp_path / "x" / "result.json").exists()
+
+
+@pytest.mark.ros
+@pytest.mark.slow
 def test_noise_aware_distillation_trains_and_evaluates_through_the_read_out(bag, tmp_path):
     """--shots/--noise: the head trains with the shot estimate of the noisy <Z> forward (and the exact noisy
     gradient back) and is evaluated with that read-out, deterministically per seed, and says so in result.json;

@@ -233,6 +233,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--backend", choices=("fused", "default.qubit", "lightning.qubit"), default="fused",
                    help="VQC simulator (VQC heads only)")
     p.add_argument("--teacher", default=None, help="teacher checkpoint (default: the one the bags name)")
+    p.add_argument("--init", default=None, metavar="CKPT",
+                   help="start from this head checkpoint's weights (a `vkd distill` result of the same head, teacher "
+                        "and task; e.g. a noise-free head to fine-tune noise-aware) instead of a fresh initialisation")
     p.add_argument("--threads", type=POSITIVE_INT, default=1,
                    help="CPU threads (default 1: more threads on busy cores slow these small steps down); "
                         "torch's, and for a VQC head on the fused C kernels the kernels' during training")

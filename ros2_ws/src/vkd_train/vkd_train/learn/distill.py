@@ -151,7 +151,9 @@ def distill(cfg: dict, progress: bool = True) -> dict:
     readout = _configure_readout(head, cfg)
     lr = cfg["lr"] if cfg["lr"] is not None else DEFAULT_LR["classical"]
     lr_circuit = cfg.get("lr_circuit") if cfg.get("lr_circuit") is not None else DEFAULT_LR["quantum"]
-    if cfg["head"] == "angle":
+    if cfg.get("init"):
+        _start_from(head, cfg["init"], cfg["head"], n_actions, teacher.metadata["encoder_sha256"])
+    elif cfg["head"] == "angle":
         init_angle_bottleneck(head, torch.as_tensor(data.features[:4096]))
     if quantum:  # the circuit and its read-out of <Z> in [-1, 1] at lr_circuit; the 512 -> 8 bottleneck at lr
         groups = [{"params": [head.weights, *head.readout.parameters()], "lr": lr_circuit}]
@@ -253,6 +255,26 @@ def distill(cfg: dict, progress: bool = True) -> dict:
     return result
 
 
+def _start_from(head, path, kind: str, n_actions: int, encoder_sha256: str) -> None:
+    """``--init``: the head's weights from a head checkpoint of the same kind, task and teacher encoder."""
+    from vkd_policy import checkpoint
+
+    ckpt = checkpoint.load(path)  # a missing or malformed file is a VkdError naming it
+    meta = ckpt.metadata
+    if meta["head"] != kind:
+        raise VkdError(f"--init {path} holds a {meta['head']!r} head, not {kind!r}", f"pass a {kind} head checkpoint")
+    if int(meta["n_actions"]) != n_actions:
+        raise VkdError(f"--init {path} has {meta['n_actions']} actions, the bags' task {n_actions}",
+                       "pass a head distilled for this task")
+    if meta.get("encoder_sha256") != encoder_sha256:
+        raise VkdError(f"--init {path} was distilled on another teacher's encoder", "pass a head of the bags' teacher")
+    try:
+        head.load_state_dict(ckpt.head)
+    except RuntimeError as error:
+        raise VkdError(f"--init {path} does not fit a {kind} head: {' '.join(str(error).split())[:200]}",
+                       "pass a checkpoint written by `vkd distill`") from None
+
+
 def _readout(cfg: dict) -> tuple[int, str, str] | None:
     """The config's read-out (shots, noise, device_model), checked; None when none is set. A bad value, or one
     set for a classical head, is a VkdError."""
@@ -283,7 +305,8 @@ def config_from_args(args: argparse.Namespace) -> dict:
             "seed": args.seed,
             "eval_every": args.eval_every, "eval_episodes": args.eval_episodes, "eval_seed": args.eval_seed,
             "backend": args.backend, "out": str(args.out), "teacher": args.teacher, "threads": args.threads,
-            "shots": args.shots, "noise": args.noise, "device_model": args.device_model}
+            "shots": args.shots, "noise": args.noise, "device_model": args.device_model,
+            "init": str(args.init) if args.init else None}
 
 
 def run(args: argparse.Namespace) -> int:

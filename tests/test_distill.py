@@ -11,6 +11,7 @@ import pytest
 import torch
 
 from models import make_models
+from vkd_train.bags.provenance import file_sha256
 from vkd_train.learn.distill import kd_loss
 
 VKD = str(Path(sys.executable).parent / "vkd")
@@ -135,14 +136,19 @@ def test_init_starts_from_a_heads_weights_and_refuses_one_that_does_not_fit(bag,
         assert before.keys() == after.keys()
         assert all(torch.equal(before[k], after[k]) for k in before), head
         assert not all(torch.equal(before[k], other[k]) for k in before), head
+    assert again["config"]["init_sha256"] == file_sha256(start)
     other_task = make_models(tmp_path / "cart", env="cartpole", heads=("angle",)) / "models/heads/cartpole_seed0_angle.pt"
     for start, message in ((tmp_path / "angle-base" / "final.pt", "holds a 'angle' head, not 'amplitude'"),
-                           (other_task, "--init"), (tmp_path / "missing.pt", "does not exist")):
+                           (_teacher, "holds a 'teacher' head"), (tmp_path / "angle-base", "is a folder"),
+                           ("", "--init is empty"), (other_task, "has 2 actions, the bags' task 3"),
+                           (tmp_path / "missing.pt", "does not exist")):
+        out = tmp_path / f"x{abs(hash(message))}"
         kind = "amplitude" if "'amplitude'" in message else "angle"
         done = subprocess.run([VKD, "distill", "--bag", str(path), "--head", kind, "--epochs", "1", "--init", str(start),
-                               "--out", str(tmp_path / "x")], capture_output=True, text=True, timeout=300)
+                               "--out", str(out)], capture_output=True, text=True, timeout=300)
         assert done.returncode == 2 and message in done.stderr and "Traceback" not in done.stderr, done.stderr
-        assert not (tmp_path / "x" / "result.json").exists()
+        assert not out.exists() if message != "has 2 actions, the bags' task 3" else \
+            not (out / "result.json").exists()  # the task is known once the bag is read
 
 
 @pytest.mark.ros

@@ -418,27 +418,47 @@ def test_signal_bursts_end_the_player_cleanly(procs, bag, tmp_path, how):
 
 # ------------------------------------------------------------------ a clean-up that never ends
 STUCK_NODE = r"""
-import sys, time
+import re, sys, threading, time
 from rclpy.node import Node
 from vkd_env import spin
 
 spin.STOP_GRACE_S = 2.0
 
 
+def idle_helper():
+    time.sleep(3600)
+
+
 class Stuck(Node):
     def __init__(self):
         super().__init__("vkd_test_stuck")
+        threading.Thread(target=idle_helper, daemon=True).start()
 
     def close(self):
         print("closing", flush=True)
-        time.sleep(3600)  # a clean-up that never returns (the rare shutdown hang of issues 13/18)
+        # stuck in C holding the GIL (exponential backtracking): no Python thread can run, only faulthandler's
+        re.match(r"(a|aa)*c", "a" * 60)
+
+
+class Busy(Node):  # its main thread stuck in a callback, in C, holding the GIL: only C-level handlers run
+    def __init__(self):
+        super().__init__("vkd_test_busy")
+        threading.Thread(target=idle_helper, daemon=True).start()
+        self.create_timer(0.5, self.on_timer)
+
+    def on_timer(self):
+        print("stuck", flush=True)
+        re.match(r"(a|aa)*c", "a" * 60)
 
 
 finish = None
+if sys.argv[1] == "busy":
+    print("ready", flush=True)
+    sys.exit(spin.run_node("busy", Busy, []))
 if sys.argv[1] == "finish":  # a node with a clean-up of its own: stacks, but never cut short
     def finish(node, stop):
         print("closing", flush=True)
-        time.sleep(5)
+        time.sleep(4)
         print("finished", flush=True)
         return 0
 print("ready", flush=True)
@@ -446,24 +466,45 @@ sys.exit(spin.run_node("stuck", Stuck, [], finish=finish))
 """
 
 
-@pytest.mark.parametrize("kind", ["close", "finish"])
+@pytest.mark.parametrize("kind,sig", [("close", signal.SIGINT), ("close", signal.SIGTERM), ("finish", signal.SIGINT)])
 def test_a_clean_up_that_hangs_after_a_signal_dumps_every_stack_and_only_a_node_with_nothing_to_save_exits(
-        tmp_path, kind):
+        tmp_path, kind, sig):
+    """The rare shutdown hang (issues 13/18) made visible: STOP_GRACE_S after the stop every thread's stack is on
+    stderr even while the main thread is stuck in C holding the GIL; a node without a finish then exits 1, one
+    with a finish (the recorder's bag) is left to finish and exits 0."""
     log = tmp_path / "stuck.log"
     with open(log, "w") as out:
         proc = subprocess.Popen([sys.executable, "-c", STUCK_NODE, kind], stdout=out, stderr=subprocess.STDOUT,
                                 stdin=subprocess.DEVNULL)
     try:
         wait_for(lambda: "ready" in log.read_text() or proc.poll() is not None, 60, what="the node up")
-        proc.send_signal(signal.SIGINT)
+        time.sleep(0.5)  # spinning
+        proc.send_signal(sig)
         code = proc.wait(timeout=30)
     finally:
         if proc.poll() is None:
             proc.kill()
     text = log.read_text()
     assert "closing" in text, text
-    assert "Timeout (0:00:02)!" in text and "most recent call first" in text, text  # every thread's stack
+    assert "Timeout (0:00:02)!" in text and "in idle_helper" in text, text  # every thread's stack
     if kind == "close":
         assert code == 1 and "in close" in text, (code, text)
     else:
         assert code == 0 and "finished" in text, (code, text)
+
+
+def test_kill_usr1_writes_every_stack_of_a_node_stuck_in_c(tmp_path):
+    log = tmp_path / "busy.log"
+    with open(log, "w") as out:
+        proc = subprocess.Popen([sys.executable, "-c", STUCK_NODE, "busy"], stdout=out, stderr=subprocess.STDOUT,
+                                stdin=subprocess.DEVNULL)
+    try:
+        wait_for(lambda: "stuck" in log.read_text() or proc.poll() is not None, 60, what="the node stuck")
+        proc.send_signal(signal.SIGUSR1)
+        wait_for(lambda: "in on_timer" in log.read_text() or proc.poll() is not None, 20, what="the stacks")
+        text = log.read_text()
+        assert "in on_timer" in text and "in idle_helper" in text, text
+        assert proc.poll() is None  # a dump, not an exit
+    finally:
+        proc.kill()
+        proc.wait()

@@ -4,6 +4,12 @@ rclpy turns SIGINT and SIGTERM into a context shutdown: ``spin`` then raises
 ``ExternalShutdownException``, and a callback caught half-way (a publish on the now invalid
 context) raises an ``RCLError``. Both mean "stop" here, so every vkd node shuts down cleanly,
 with exit code 0 and no traceback, and runs its own clean-up.
+
+A clean-up that hangs is not waited on for ever: ``STOP_GRACE_S`` after the stop, every thread's Python
+stack goes to stderr, and a node with nothing of its own to save (no ``finish``: head_node, env_node,
+camera_node) exits with code 1 (its Fast DDS shared-memory segment is then left behind, as after a kill);
+the recorder and the player are never cut short. ``kill -USR1 PID`` writes every thread's stack of any
+vkd node at any time, even one whose main thread is stuck in C.
 """
 from __future__ import annotations
 
@@ -63,7 +69,7 @@ def spin_until(node, done: Callable[[], bool] = lambda: False, period: float = 0
     return not node.context.ok()
 
 
-def init_with_stop_flag(args: list[str] | None = None) -> threading.Event:
+def init_with_stop_flag(args: list[str] | None = None, exit_on_hang: bool = False) -> threading.Event:
     """``rclpy.init`` for a node that must never be interrupted half-way (the recorder writing a bag).
 
     rclpy's own SIGINT handling also raises ``KeyboardInterrupt`` wherever the main thread happens
@@ -72,6 +78,8 @@ def init_with_stop_flag(args: list[str] | None = None) -> threading.Event:
     returned flag, and the node's spin loop stops at the next callback boundary (≤ 0.1 s). Repeated
     signals are harmless; call ``ignore_stop_signals`` once the clean-up is done, or a signal landing
     while Python shuts down (it restores the default handlers then) would still kill the process.
+    ``exit_on_hang``: whether a clean-up still running ``STOP_GRACE_S`` after the stop ends the process
+    (exit 1) after writing every stack; False (the default, for a node with data to save) only writes them.
     """
     from rclpy.signals import SignalHandlerOptions
 
@@ -84,25 +92,36 @@ def init_with_stop_flag(args: list[str] | None = None) -> threading.Event:
     def request_stop(_signum, _frame) -> None:
         stop.set()
 
+    _WATCH["exit"] = bool(exit_on_hang)
+    _watch_stop_signals(stop)  # first: a signal from now on reaches the watcher
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, request_stop)
-    _watch_stop_signals(stop)
     return stop
 
 
 #: Seconds a node may take, after SIGINT/SIGTERM, to finish its clean-up and exit. Past them every
-#: thread's Python stack is written to stderr (faulthandler, which needs neither the GIL nor the main
-#: thread), and a node with nothing of its own to save exits with code 1 instead of hanging.
-STOP_GRACE_S = 15.0
-_WATCH: dict = {"exit": True}
+#: thread's Python stack is written to stderr (faulthandler's own thread, which needs neither the GIL nor
+#: the main thread), and a node with nothing of its own to save exits with code 1 instead of hanging.
+#: Shorter than the 15 s a ``vkd launch`` waits before it kills a node, so the stacks are not lost.
+STOP_GRACE_S = 8.0
+_WATCH: dict = {"exit": False}
+
+
+def arm_stop_grace() -> None:
+    """Start (or restart) the grace timer: ``STOP_GRACE_S`` from now, every stack, and exit 1 if so set."""
+    faulthandler.dump_traceback_later(STOP_GRACE_S, exit=_WATCH["exit"], file=sys.stderr)
 
 
 def _watch_stop_signals(stop: threading.Event) -> None:
-    """Set ``stop`` from a thread of its own as soon as SIGINT/SIGTERM arrives, and arm the grace timer.
+    """Set ``stop`` from a thread of its own as soon as SIGINT/SIGTERM arrives, and arm the grace timer;
+    ``kill -USR1`` dumps every stack at once (faulthandler's C handler).
 
     Python runs a signal handler on the main thread between two bytecodes, so a main thread blocked in C
     (an executor's wait, a DDS call) would not even see the stop. The C-level handler also writes the
-    signal's number to the wakeup fd at once; this thread reads it."""
+    signal's number to the wakeup fd at once; this thread reads it. (A main thread stuck in C while it
+    holds the GIL keeps this thread from running too; ``run_node`` arms the timer again from the main
+    thread when spinning ends, and SIGUSR1 needs no GIL.)"""
+    faulthandler.register(signal.SIGUSR1, file=sys.stderr, all_threads=True)
     read_fd, write_fd = os.pipe()
     os.set_blocking(write_fd, False)
     signal.set_wakeup_fd(write_fd, warn_on_full_buffer=False)
@@ -117,7 +136,7 @@ def _watch_stop_signals(stop: threading.Event) -> None:
                 return
             if signal.SIGINT in data or signal.SIGTERM in data:
                 stop.set()
-                faulthandler.dump_traceback_later(STOP_GRACE_S, exit=_WATCH["exit"], file=sys.stderr)
+                arm_stop_grace()
                 return
 
     threading.Thread(target=watch, name="vkd-stop-watch", daemon=True).start()
@@ -291,12 +310,14 @@ def run_node(name: str, make: Callable, args: list[str] | None = None, serve: Ca
     one), destroy and shut down. Returns ``finish``'s exit code (default 0). SIGINT/SIGTERM only set
     ``stop``: rclpy's own handlers would shut the context down under a running callback, whose publish
     then fails with a FATAL line. A managed node (:class:`ManagedNode`) still up when spinning ends goes
-    through its ``shutdown`` transition first."""
+    through its ``shutdown`` transition first. A clean-up still running ``STOP_GRACE_S`` after a stop signal
+    writes every thread's stack to stderr and, without a ``finish``, exits 1 (module docstring)."""
     from vkd_env.errors import VkdError
 
     try:
         load_params_files(sys.argv if args is None else args)
-        stop = init_with_stop_flag(args)
+        # a node with a clean-up of its own (a bag to close) is never cut short
+        stop = init_with_stop_flag(args, exit_on_hang=finish is None)
     except VkdError as error:
         print(f"{name}: error: {one_line(error)}", file=sys.stderr)
         ignore_stop_signals()
@@ -304,7 +325,6 @@ def run_node(name: str, make: Callable, args: list[str] | None = None, serve: Ca
     from rclpy.exceptions import NameValidationException
     from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 
-    _WATCH["exit"] = finish is None  # a node with a clean-up of its own (a bag to close) is never cut short
     node = None
     try:
         try:
@@ -330,6 +350,8 @@ def run_node(name: str, make: Callable, args: list[str] | None = None, serve: Ca
         else:
             serve(node, stop)
     finally:
+        if stop.is_set():
+            arm_stop_grace()  # from the main thread too, which surely holds the GIL here
         if isinstance(node, ManagedNode):
             node.shut_down_if_up()
         if finish is not None:

@@ -148,12 +148,12 @@ def distill(cfg: dict, progress: bool = True) -> dict:
     n_actions = data.n_actions
     head = make_head(cfg["head"], n_actions, backend=cfg["backend"])
     quantum = cfg["head"] in QUANTUM
+    if cfg.get("init") is not None:  # before the read-out: a device model transpiles the head's own weights
+        _start_from(head, cfg["init"], cfg["head"], n_actions, teacher.metadata["encoder_sha256"])
     readout = _configure_readout(head, cfg)
     lr = cfg["lr"] if cfg["lr"] is not None else DEFAULT_LR["classical"]
     lr_circuit = cfg.get("lr_circuit") if cfg.get("lr_circuit") is not None else DEFAULT_LR["quantum"]
-    if cfg.get("init"):
-        _start_from(head, cfg["init"], cfg["head"], n_actions, teacher.metadata["encoder_sha256"])
-    elif cfg["head"] == "angle":
+    if cfg.get("init") is None and cfg["head"] == "angle":
         init_angle_bottleneck(head, torch.as_tensor(data.features[:4096]))
     if quantum:  # the circuit and its read-out of <Z> in [-1, 1] at lr_circuit; the 512 -> 8 bottleneck at lr
         groups = [{"params": [head.weights, *head.readout.parameters()], "lr": lr_circuit}]
@@ -255,14 +255,26 @@ def distill(cfg: dict, progress: bool = True) -> dict:
     return result
 
 
-def _start_from(head, path, kind: str, n_actions: int, encoder_sha256: str) -> None:
-    """``--init``: the head's weights from a head checkpoint of the same kind, task and teacher encoder."""
+def _init_checkpoint(path, kind: str):
+    """``--init``'s checkpoint, loaded and checked to hold a ``kind`` head (before any bag is read)."""
     from vkd_policy import checkpoint
 
+    if not str(path).strip():
+        raise VkdError("--init is empty", "pass a head checkpoint written by `vkd distill` (or leave --init out)")
+    if Path(path).is_dir():
+        raise VkdError(f"--init {path} is a folder", f"pass the checkpoint inside it, e.g. {Path(path) / 'best.pt'}")
     ckpt = checkpoint.load(path)  # a missing or malformed file is a VkdError naming it
+    found = ckpt.metadata["head"]
+    if found != kind:
+        article = "an" if kind[0] in "aeiou" else "a"
+        raise VkdError(f"--init {path} holds a {found!r} head, not {kind!r}", f"pass {article} {kind} head checkpoint")
+    return ckpt
+
+
+def _start_from(head, path, kind: str, n_actions: int, encoder_sha256: str) -> None:
+    """``--init``: the head's weights from a head checkpoint of the same kind, task and teacher encoder."""
+    ckpt = _init_checkpoint(path, kind)
     meta = ckpt.metadata
-    if meta["head"] != kind:
-        raise VkdError(f"--init {path} holds a {meta['head']!r} head, not {kind!r}", f"pass a {kind} head checkpoint")
     if int(meta["n_actions"]) != n_actions:
         raise VkdError(f"--init {path} has {meta['n_actions']} actions, the bags' task {n_actions}",
                        "pass a head distilled for this task")
@@ -271,7 +283,7 @@ def _start_from(head, path, kind: str, n_actions: int, encoder_sha256: str) -> N
     try:
         head.load_state_dict(ckpt.head)
     except RuntimeError as error:
-        raise VkdError(f"--init {path} does not fit a {kind} head: {' '.join(str(error).split())[:200]}",
+        raise VkdError(f"--init {path} does not fit a {kind} head: {' '.join(str(error).split())[:500]}",
                        "pass a checkpoint written by `vkd distill`") from None
 
 
@@ -306,7 +318,7 @@ def config_from_args(args: argparse.Namespace) -> dict:
             "eval_every": args.eval_every, "eval_episodes": args.eval_episodes, "eval_seed": args.eval_seed,
             "backend": args.backend, "out": str(args.out), "teacher": args.teacher, "threads": args.threads,
             "shots": args.shots, "noise": args.noise, "device_model": args.device_model,
-            "init": str(args.init) if args.init else None}
+            "init": None if args.init is None else str(args.init)}
 
 
 def run(args: argparse.Namespace) -> int:
@@ -321,6 +333,11 @@ def run(args: argparse.Namespace) -> int:
     if cfg["temperature"] <= 0 or not math.isfinite(cfg["temperature"]):
         raise VkdError(f"--temperature must be positive, got {cfg['temperature']}")
     _readout(cfg)  # a bad read-out, or one for a classical head: refused before the bag is read
+    if cfg["init"] is not None:
+        from vkd_train.bags.provenance import file_sha256
+
+        _init_checkpoint(cfg["init"], cfg["head"])  # so is a bad --init
+        cfg["init_sha256"] = file_sha256(cfg["init"])
     r = distill(cfg)
     print(f"{r['head']} on {r['env']}: selected {r['selected']:.1f} (final {r['final']:.1f}, best {r['best']:.1f} at "
           f"epoch {r['best_epoch']}, drift {r['drift']:.1f}); {r['head_parameters']} head parameters "

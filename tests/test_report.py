@@ -20,7 +20,9 @@ TABLES = ("table2.md", "table3.md", "table2.csv", "table3.csv")
 COMMITTED = [(ROOT / "docs/results", TABLES + ("budget.md", "budget.csv")),
              (ROOT / "docs/results/budget", TABLES + ("budget.md", "budget.csv")),
              (ROOT / "docs/results/budget/ablation_amplitude", TABLES),
-             (ROOT / "docs/results/finetune", ("finetune.md", "finetune.csv"))]
+             (ROOT / "docs/results/finetune", ("finetune.md", "finetune.csv")),
+             (ROOT / "docs/results/lunar", TABLES),
+             (ROOT / "docs/results/lunar/budget", TABLES + ("budget.md", "budget.csv"))]
 
 
 @pytest.mark.parametrize("folder,files", COMMITTED, ids=[str(f.relative_to(ROOT)) for f, _ in COMMITTED])

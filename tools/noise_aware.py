@@ -10,8 +10,9 @@ number of Adam steps:
 * ``control``: the same ``vkd distill --init STUDENT`` noise-free (so the extra training itself is controlled);
 
 then evaluate both final heads at that read-out (``vkd evaluate --shots 64 --noise ...``) over EPISODES seeded
-episodes. Fine-tuning rather than distilling from scratch: a full 20-epoch noise-aware distillation costs ~1.5 h
-(Angle) to ~7 h (Amplitude) per head on this machine's two cores, 20 heads; FINE_TUNE below is what fits.
+episodes. Fine-tuning rather than distilling from scratch: a full 20-epoch noise-aware distillation costs ~1.5-2.5 h
+(Angle) to ~2-6 h (Amplitude) per head on this machine's two cores (this experiment's steps: 2.6-4.7 s and
+4.1-11.2 s), 20 heads; FINE_TUNE below is what fits.
 
 Resumable: every step writes its result atomically and is skipped when present and made with this file's
 settings (a cell made otherwise is run again). ``--report`` writes the table to docs/results/noise_aware/: per
@@ -41,7 +42,7 @@ HEADS = ("angle", "amplitude")
 STUDENT = "runs/budget/{env}/teacher{teacher}/{head}/budgetfull/rep0/best.pt"
 BAG = "bags/{env}_seed{teacher}_kd"
 SHOTS, NOISE = 64, "depol=0.01,depol2=0.01"
-# the first 4000 recorded steps' whole episodes (~3990 steps: 16 batches of 256, the last smaller), twice
+# the first 4000 recorded steps' whole episodes (3758-3994 steps: 15-16 batches of 256, the last smaller), twice
 FINE_TUNE = ("--budget", "4000", "--epochs", "2", "--eval-every", "2", "--eval-episodes", "1")
 EPISODES, EVAL_SEED = 20, 2_000_000  # not the distillation's selection seeds (1 000 000..)
 OUT = ROOT / "runs" / "noise_aware"
@@ -191,7 +192,7 @@ def report(seed: int = 0) -> None:
     for r in rows:
         lines.append(f"| {r['env']} | {r['head']} | {r['teachers']} | {r['control']:.1f} | {ci(r['control_ci'])} | "
                      f"{r['aware']:.1f} | {ci(r['aware_ci'])} | {r['diff']:+.1f} | {ci(r['diff_ci'])} | "
-                     f"{r['wins']}/{r['teachers']} | {r['p_t']:.3f} | {r['p_sign']:.3f} |")
+                     f"{r['wins']}/{r['teachers']} | {r['p_t']:.3f} | {r['p_sign']:.4f} |")
     per = ["| env | head | teacher | control | aware |", "|---|---|---|---|---|"]
     for r in rows:
         for t, (c, a) in r["per_teacher"].items():

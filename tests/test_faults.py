@@ -69,40 +69,55 @@ def _complete_episodes(loop, at_least: int) -> range:
 
 
 class Switching:
-    """In process: ``first`` answers the first ``at`` steps, then ``then`` (a head swap at step ``at``)."""
+    """In process: ``heads[0]`` answers the steps before ``at[0]``, then ``heads[1]`` until ``at[1]``, ... (head
+    swaps at those step indices)."""
 
-    def __init__(self, first, then, at: int):
-        self.first, self.then, self.at, self.calls = first, then, at, 0
+    def __init__(self, heads, at):
+        self.heads, self.at, self.calls = heads, at, 0
 
     def logits(self, obs):
+        k = sum(self.calls >= a for a in self.at)
         self.calls += 1
-        return (self.first if self.calls <= self.at else self.then).logits(obs)
+        return self.heads[k].logits(obs)
+
+
+def _swaps(steps: list[dict]) -> list[int]:
+    """Indices of the steps answered by another head than the step before."""
+    return [i for i in range(1, len(steps)) if steps[i]["head"] != steps[i - 1]["head"]]
 
 
 def test_head_swapped_mid_episode_every_step_is_the_old_head_s_then_the_new_one_s(home, monkeypatch):
+    """``ros2 param set head`` while the loop runs: every step is answered by the head set at that moment, none
+    lost or doubled. A swap lands where the set does; should it land on an episode's first step, the head is set
+    back and again (at most four sets) until one lands mid-episode."""
     loop = _loop(home, monkeypatch)
     seen = lambda: loop.attached.count(range(loop.first_episode, 10**6))  # noqa: E731  (cheap: a spin predicate)
     episodes_seen = lambda: len([k for k in loop.attached.per_episode if k >= loop.first_episode])  # noqa: E731
     try:
         loop.spin_until(lambda: seen() >= 40, 60, "40 steps of a whole episode")
         before = _env_counts(loop)
-        setter = subprocess.Popen([ROS2, "param", "set", "/head_node", "head", "amplitude", "--timeout", "20"],
-                                  env=loop.env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-        loop.spin_until(lambda: setter.poll() is not None, 60, "ros2 param set")  # keep observing meanwhile
-        assert setter.returncode == 0, setter.stdout.read()
-        swap_seen = seen()
-        loop.spin_until(lambda: seen() >= swap_seen + 60, 60, "60 more steps")
+        for name in ("amplitude", "d8", "amplitude", "d8"):
+            setter = subprocess.Popen([ROS2, "param", "set", "/head_node", "head", name, "--timeout", "20"],
+                                      env=loop.env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+            loop.spin_until(lambda: setter.poll() is not None, 60, "ros2 param set")  # keep observing meanwhile
+            assert setter.returncode == 0, setter.stdout.read()
+            swap_seen = seen()
+            loop.spin_until(lambda: seen() >= swap_seen + 60, 60, "60 more steps")
+            so_far = loop.attached.steps(range(loop.first_episode, 10**6))
+            if any(so_far[i]["t"] > 0 for i in _swaps(so_far)):
+                break
         episodes = _complete_episodes(loop, episodes_seen() + 1)
         got = loop.attached.steps(episodes)
         counts = _env_counts(loop)
     finally:
         loop.close()
     heads = [s["head"] for s in got]
-    swap = heads.index("amplitude")
-    assert set(heads[:swap]) == {"d8"} and set(heads[swap:]) == {"amplitude"}
-    assert got[swap]["t"] > 0  # the swap happened mid-episode
-    want = trace(Switching(_policy(home, "d8"), _policy(home, "amplitude"), swap), "acrobot", len(episodes),
-                 seed=0, first=episodes.start)
+    swaps = _swaps(got)
+    order = [heads[0]] + [heads[i] for i in swaps]
+    assert swaps and order == ["d8", "amplitude", "d8", "amplitude", "d8"][:len(order)], order  # each set, in turn
+    assert any(got[i]["t"] > 0 for i in swaps), [got[i]["t"] for i in swaps]  # a swap happened mid-episode
+    policies = {"d8": _policy(home, "d8"), "amplitude": _policy(home, "amplitude")}
+    want = trace(Switching([policies[h] for h in order], swaps), "acrobot", len(episodes), seed=0, first=episodes.start)
     assert_same_steps(got, want)  # not one step lost, doubled, or answered by the other head
     assert [counts[k] - before[k] for k in ("stale", "duplicate", "resent", "rematched")] == [0, 0, 0, 0]
 

@@ -508,3 +508,37 @@ def test_kill_usr1_writes_every_stack_of_a_node_stuck_in_c(tmp_path):
     finally:
         proc.kill()
         proc.wait()
+
+
+HANDLER_LOCKS = r"""
+import signal, sys
+from vkd_env import spin
+
+stop = spin.init_with_stop_flag([])
+handler = signal.getsignal(signal.SIGINT)
+calls = []
+
+
+def profile(frame, event, arg):
+    if event == "c_call":
+        calls.append(f"{type(getattr(arg, '__self__', None)).__name__}.{arg.__name__}")
+
+
+sys.setprofile(profile)
+handler(signal.SIGINT, None)
+handler(signal.SIGINT, None)
+sys.setprofile(None)
+print("set" if stop.is_set() else "not set", calls, flush=True)
+spin.ignore_stop_signals()
+"""
+
+
+def test_the_stop_signal_handler_takes_no_lock_so_a_second_signal_inside_it_cannot_deadlock(tmp_path):
+    """The shutdown hang of issues 13/18, found with py-spy on a head_node stuck after SIGINT under a frame flood: the
+    handler set a threading.Event, whose set() takes a lock; the forwarded second signal ran the handler again
+    inside the first set() and waited on that lock for ever. Every C call the handler makes is recorded; none may
+    acquire a lock (planted: the Event back -> lock.__enter__)."""
+    done = subprocess.run([sys.executable, "-c", HANDLER_LOCKS], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert done.stdout.startswith("set "), done.stdout
+    assert "lock" not in done.stdout.lower() and "acquire" not in done.stdout, done.stdout

@@ -10,10 +10,8 @@ from __future__ import annotations
 import importlib
 import os
 import signal
-import threading
 import time
 
-STOP = threading.Event()
 _SIGNAL = {"number": None}
 HIDDEN_PREFIX = "_"
 # How long a call listens to discovery. ros2cli without its daemon listens 0.5 s; with Fast DDS here a node
@@ -43,16 +41,15 @@ class Interrupted(Exception):
 
 
 def install_signal_handlers() -> None:
-    def stop(signum, _frame):
+    def stop(signum, _frame):  # one store, no lock: a second signal may run this again inside itself
         _SIGNAL["number"] = signum
-        STOP.set()
 
     signal.signal(signal.SIGINT, stop)
     signal.signal(signal.SIGTERM, stop)
 
 
 def check_stop() -> None:
-    if STOP.is_set():
+    if _SIGNAL["number"] is not None:
         raise Interrupted()
 
 

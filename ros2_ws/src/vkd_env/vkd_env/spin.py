@@ -69,7 +69,35 @@ def spin_until(node, done: Callable[[], bool] = lambda: False, period: float = 0
     return not node.context.ok()
 
 
-def init_with_stop_flag(args: list[str] | None = None, exit_on_hang: bool = False) -> threading.Event:
+class StopFlag:
+    """A stop request that a signal handler may set: one attribute store, no lock.
+
+    ``threading.Event.set`` takes the Event's lock; Python runs signal handlers on the main thread between two
+    bytecodes, so a second signal landing while the first handler is inside ``set`` (a Ctrl-C burst, or a
+    terminal's signal to the group followed by ``ros2 run`` forwarding it) runs the handler again inside it,
+    and the second ``set`` waits for ever on the lock the first one holds: the main thread deadlocks with no
+    line logged (seen: head_node under a frame flood, stacks taken with py-spy). Same interface as the Event's
+    ``set``/``is_set``, and ``wait`` polls."""
+
+    __slots__ = ("_set",)
+
+    def __init__(self) -> None:
+        self._set = False
+
+    def set(self) -> None:
+        self._set = True
+
+    def is_set(self) -> bool:
+        return self._set
+
+    def wait(self, timeout: float | None = None) -> bool:
+        end = None if timeout is None else time.monotonic() + timeout
+        while not self._set and (end is None or time.monotonic() < end):
+            time.sleep(0.01)
+        return self._set
+
+
+def init_with_stop_flag(args: list[str] | None = None, exit_on_hang: bool = False) -> StopFlag:
     """``rclpy.init`` for a node that must never be interrupted half-way (the recorder writing a bag).
 
     rclpy's own SIGINT handling also raises ``KeyboardInterrupt`` wherever the main thread happens
@@ -87,9 +115,9 @@ def init_with_stop_flag(args: list[str] | None = None, exit_on_hang: bool = Fals
 
     use_vkd_profile()  # before the process's first participant: Fast DDS reads its profile once
     _init_rcl(lambda: rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO))
-    stop = threading.Event()
+    stop = StopFlag()
 
-    def request_stop(_signum, _frame) -> None:
+    def request_stop(_signum, _frame) -> None:  # runs again inside itself on a second signal: no locks here
         stop.set()
 
     _WATCH["exit"] = bool(exit_on_hang)
@@ -112,7 +140,7 @@ def arm_stop_grace() -> None:
     faulthandler.dump_traceback_later(STOP_GRACE_S, exit=_WATCH["exit"], file=sys.stderr)
 
 
-def _watch_stop_signals(stop: threading.Event) -> None:
+def _watch_stop_signals(stop: StopFlag) -> None:
     """Set ``stop`` from a thread of its own as soon as SIGINT/SIGTERM arrives, and arm the grace timer;
     ``kill -USR1`` dumps every stack at once (faulthandler's C handler).
 
@@ -347,6 +375,9 @@ def run_node(name: str, make: Callable, args: list[str] | None = None, serve: Ca
     try:
         if serve is None:
             spin_until(node, lambda: stop.is_set() or finalized(node))
+            if finalized(node) and not stop.is_set():  # shut down by a `change_state` call: its answer was just
+                end = time.monotonic() + 0.5  # handed to DDS; a node destroyed at once can drop it unsent
+                spin_until(node, lambda: stop.is_set() or time.monotonic() > end, period=0.05)
         else:
             serve(node, stop)
     finally:
@@ -365,14 +396,14 @@ def run_node(name: str, make: Callable, args: list[str] | None = None, serve: Ca
     return code
 
 
-def serve_until_done(node, stop: threading.Event) -> None:
+def serve_until_done(node, stop: StopFlag) -> None:
     """For a node with ``done`` and ``linger(stop)``: spin until done or stopped; when done, linger."""
     spin_until(node, lambda: node.done or stop.is_set() or finalized(node))
     if node.done and not stop.is_set() and not finalized(node):
         node.linger(stop)
 
 
-def linger(node, publishers, stop: threading.Event, spin_s: float, ack_s: float = 5.0) -> None:
+def linger(node, publishers, stop: StopFlag, spin_s: float, ack_s: float = 5.0) -> None:
     """After a node's last message: spin ``spin_s`` for late subscribers (unless ``stop`` is set), then
     wait (at most ``ack_s`` each) until every reliable subscriber of ``publishers`` has acknowledged."""
     end = time.monotonic() + spin_s

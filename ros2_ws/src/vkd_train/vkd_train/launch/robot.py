@@ -16,7 +16,6 @@ import time
 from pathlib import Path
 
 from vkd_env.errors import VkdError
-from vkd_env.spin import StopFlag
 from vkd_train.launch.processes import check_namespace
 
 
@@ -47,6 +46,8 @@ def run(args: argparse.Namespace) -> int:
             raise VkdError(f"the {kind} checkpoint {path} does not exist",
                            "pass --teacher / --head-checkpoint, or use a shipped head (docs/heads.md)")
     domain = args.domain_id if args.domain_id is not None else _domain_of_shell()
+    from vkd_env.spin import StopFlag  # here: this module imports without rclpy
+
     stop = StopFlag()  # set by a signal handler: lock-free (vkd_env.spin.StopFlag says why)
     previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
     where = f"{namespace} (ROS_DOMAIN_ID {domain})"

@@ -524,10 +524,12 @@ def profile(frame, event, arg):
         calls.append(f"{type(getattr(arg, '__self__', None)).__name__}.{arg.__name__}")
 
 
-sys.setprofile(profile)
-handler(signal.SIGINT, None)
-handler(signal.SIGINT, None)
-sys.setprofile(None)
+for sig in (signal.SIGINT, signal.SIGTERM):
+    handler = signal.getsignal(sig)
+    sys.setprofile(profile)
+    handler(sig, None)
+    handler(sig, None)
+    sys.setprofile(None)
 print("set" if stop.is_set() else "not set", calls, flush=True)
 spin.ignore_stop_signals()
 """
@@ -541,4 +543,6 @@ def test_the_stop_signal_handler_takes_no_lock_so_a_second_signal_inside_it_cann
     done = subprocess.run([sys.executable, "-c", HANDLER_LOCKS], capture_output=True, text=True, timeout=60)
     assert done.returncode == 0, done.stdout + done.stderr
     assert done.stdout.startswith("set "), done.stdout
-    assert "lock" not in done.stdout.lower() and "acquire" not in done.stdout, done.stdout
+    # no C call at all (a lock, a write, a queue: each can be mid-call when the second signal lands); the only
+    # entries are the profiler's own switch-offs
+    assert done.stdout.split(" ", 1)[1].strip() == str(["module.setprofile"] * 2), done.stdout

@@ -375,11 +375,11 @@ def run_node(name: str, make: Callable, args: list[str] | None = None, serve: Ca
     try:
         if serve is None:
             spin_until(node, lambda: stop.is_set() or finalized(node))
-            if finalized(node) and not stop.is_set():  # shut down by a `change_state` call: its answer was just
-                end = time.monotonic() + 0.5  # handed to DDS; a node destroyed at once can drop it unsent
-                spin_until(node, lambda: stop.is_set() or time.monotonic() > end, period=0.05)
         else:
             serve(node, stop)
+        if finalized(node) and not stop.is_set():  # shut down by a `change_state` call: its answer was just
+            end = time.monotonic() + 0.5  # handed to DDS; a node destroyed at once can drop it unsent
+            spin_until(node, lambda: stop.is_set() or time.monotonic() > end, period=0.05)
     finally:
         if stop.is_set():
             arm_stop_grace()  # from the main thread too, which surely holds the GIL here

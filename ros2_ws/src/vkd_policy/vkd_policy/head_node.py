@@ -597,6 +597,7 @@ class HeadNode(ManagedNode):
             level, message = DiagnosticStatus.OK, (
                 f"inactive: head {values['head']} loaded, not answering ({self.counts['ignored']} frames ignored); "
                 "activate to serve" if state == "inactive" else
+                f"finalized: shut down, exiting ({self.counts['ignored']} frames ignored)" if state == "finalized" else
                 f"{state}: not answering ({self.counts['ignored']} frames ignored); configure and activate to serve")
         if self.problem:
             level, message = DiagnosticStatus.ERROR, self.problem

@@ -97,7 +97,8 @@ def run_cell(cell, seed: int) -> str:
 def _run_cell(cell, seed: int) -> str:
     env, teacher, head, arm = cell
     out = folder(*cell)
-    if made_here(cell, seed) is None:
+    why = made_here(cell, seed)
+    if why is None:
         return f"{cell}: {_json(out / 'eval.json')['mean']:.1f} (done)"
     log = out.parent / f"{arm}.log"
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -105,8 +106,7 @@ def _run_cell(cell, seed: int) -> str:
     if not student.is_file():
         return f"{cell}: no student {student} (run `vkd sweep configs/paper_budget.yaml`)"
     readout = ("--shots", str(SHOTS), "--noise", NOISE)
-    result = _json(out / "result.json")
-    if result is None or made_here(cell, seed).startswith("result.json"):
+    if _json(out / "result.json") is None or why.startswith("result.json"):
         (out / "eval.json").unlink(missing_ok=True)  # an evaluation of the head being replaced
         cmd = [VKD, "distill", "--bag", str(ROOT / BAG.format(env=env, teacher=teacher)), "--head", head,
                "--init", str(student), *FINE_TUNE, "--seed", str(seed), "--out", str(out), "--force"]

@@ -951,24 +951,24 @@ class _NoisyZ(torch.autograd.Function):
         x = inputs.detach().to(torch.float64)
         grad_x = grad_w = None
         with _one_thread(), torch.enable_grad():  # one thread, as the pull-back
-                if ctx.needs_input_grad[1]:
-                    w = weights.detach().to(torch.float64).requires_grad_(True)
-                    plan = _plan(kind, w, model, n, torch.float64, inputs.device)
-                    with torch.no_grad():
-                        rho_bar = _aggregate(kind, x, g, plan)
-                    total = torch.zeros((), dtype=torch.float64, device=inputs.device)
-                    for q in range(n):  # one state at a time: the graph of one 4^n density matrix in memory
-                        total = total + _start_to_z(rho_bar[q:q + 1], plan, model)[0, q]
-                    grad_w = torch.autograd.grad(total, w)[0].to(weights.dtype)
-                if ctx.needs_input_grad[0]:
-                    obs = _observables(kind, weights, model, n, inputs.device)
-                    if kind == "amplitude":
-                        grad_x = 2 * sum((x @ obs[q]) * g[:, q:q + 1] for q in range(n))
-                    else:
-                        xg = x.clone().requires_grad_(True)
-                        rho = _product(_embedded(xg, _embedding_plan(model, n, inputs.device)).real)
-                        grad_x = torch.autograd.grad(rho @ obs.transpose(0, 1), xg, g)[0]
-                    grad_x = grad_x.to(inputs.dtype)
+            if ctx.needs_input_grad[1]:
+                w = weights.detach().to(torch.float64).requires_grad_(True)
+                plan = _plan(kind, w, model, n, torch.float64, inputs.device)
+                with torch.no_grad():
+                    rho_bar = _aggregate(kind, x, g, plan)
+                total = torch.zeros((), dtype=torch.float64, device=inputs.device)
+                for q in range(n):  # one state at a time: the graph of one 4^n density matrix in memory
+                    total = total + _start_to_z(rho_bar[q:q + 1], plan, model)[0, q]
+                grad_w = torch.autograd.grad(total, w)[0].to(weights.dtype)
+            if ctx.needs_input_grad[0]:
+                obs = _observables(kind, weights, model, n, inputs.device)
+                if kind == "amplitude":
+                    grad_x = 2 * sum((x @ obs[q]) * g[:, q:q + 1] for q in range(n))
+                else:
+                    xg = x.clone().requires_grad_(True)
+                    rho = _product(_embedded(xg, _embedding_plan(model, n, inputs.device)).real)
+                    grad_x = torch.autograd.grad(rho @ obs.transpose(0, 1), xg, g)[0]
+                grad_x = grad_x.to(inputs.dtype)
         return grad_x, grad_w, None, None, None, None
 
 

@@ -639,14 +639,15 @@ def finetune_figure(rows: list[dict], path: Path) -> None:
 
 def run(args: argparse.Namespace) -> int:
     root = Path(args.results_dir)
-    if root.is_dir() and not collect(root) and collect_finetune(root):  # a folder of `vkd finetune` runs
+    finetune = collect_finetune(root) if root.is_dir() else []
+    if finetune and not collect(root):  # a folder of `vkd finetune` runs
         w = finetune_report(root, Path(args.out))
         print(w["markdown"])
         print(f"\nwrote {args.out}/report.md, finetune (.md, .csv) and finetune.png from {w['runs']} fine-tuning runs")
         return 0
     r = report(args.results_dir, args.out)
-    if root.is_dir() and collect_finetune(root):  # a folder that mixes kinds: those are not in these tables
-        print(f"note: {len(collect_finetune(root))} vkd finetune results under {root} are not in this report; run "
+    if finetune:  # a folder that mixes kinds: those are not in these tables
+        print(f"note: {len(finetune)} vkd finetune results under {root} are not in this report; run "
               "`vkd report` on their own folder", file=sys.stderr)
     if r["table2"]:
         print(markdown_t2(r["table2"]))

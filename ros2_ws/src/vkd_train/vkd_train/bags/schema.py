@@ -26,6 +26,9 @@ from functools import lru_cache
 
 import numpy as np
 
+# Channel names inside the bag file, not the recorder's topics (those are relative, vkd_env.topics, and follow
+# -r __ns:=...): a KD bag is one format whatever namespace it was recorded in, and rosbag2 names channels by
+# fully qualified topic, so these are absolute.
 OBS, FEATURES, ACTION, TRANSITION, EPISODE = ("/vkd/observation", "/vkd/features", "/vkd/action",
                                               "/vkd/transition", "/vkd/episode")
 # The newest frame of each step's observation as a mono8 Image, so image viewers show the bag. A

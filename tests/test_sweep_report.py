@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -62,6 +63,27 @@ def test_sweep_runs_the_grid_resumes_and_reports_failures_then_report_tables(tmp
     assert stale.returncode != 0 and "recorded by another teacher" in stale.stderr, stale.stdout + stale.stderr
     assert "Traceback" not in stale.stderr and "move" in stale.stderr
     assert sorted(p.stat().st_mtime_ns for p in (tmp_path / "results").rglob("*")) == before
+
+
+# the sweep's Ray worker, defined in __main__ so Ray pickles it by value: it reports its own niceness
+RAY_NICENESS = """
+import os
+from vkd_train.learn.sweep import execute
+statuses = list(execute([0, 1], {}, "ray", 2, worker=lambda run, cfg: {"status": "ok", "nice": os.nice(0)}))
+print("nice", os.nice(0), *sorted(s["nice"] for s in statuses))
+"""
+
+
+@pytest.mark.slow
+def test_a_local_ray_runs_its_workers_at_the_sweep_s_own_priority(tmp_path):
+    """Ray starts its workers at nice 15 unless told otherwise; behind any busy process they then starve (two
+    runs with the cores loaded: 156 s on Ray against 40 s on the local pool)."""
+    env = {k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"}
+    done = subprocess.run([sys.executable, "-c", RAY_NICENESS], capture_output=True, text=True, timeout=300,
+                          cwd=tmp_path, env=env)
+    assert done.returncode == 0, done.stdout + done.stderr
+    line = [x for x in done.stdout.splitlines() if x.startswith("nice ")][-1].split()
+    assert line[2:] == [line[1], line[1]], line  # both workers at the driver's niceness
 
 
 @pytest.mark.slow

@@ -44,7 +44,7 @@ def test_a_task_vkd_does_not_ship_goes_from_teacher_to_head_node(tmp_path):
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     assert f"d8 on {TOY}" in done.stdout
     done = vkd("launch", "--env", TOY, "--head", "d8", "--head-checkpoint", str(tmp_path / "d8/best.pt"), "--teacher",
-               str(teacher), "--episodes", "3", "--seed", "7", "--domain-id", str(40 + os.getpid() % 150), timeout=300)
+               str(teacher), "--episodes", "3", "--seed", "7", timeout=300)  # on the worker's own domain (conftest)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     served = [(float(r), int(n)) for r, n in re.findall(r"episode \d+: return (-?[\d.]+), (\d+) steps", done.stdout)]
     assert len(served) == 3, done.stdout

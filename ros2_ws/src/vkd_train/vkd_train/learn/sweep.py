@@ -167,11 +167,12 @@ def execute(runs: list, cfg: dict, executor: str, jobs: int, ray_address: str | 
     started_here = not ray.is_initialized()
     if address:
         ray.init(address=address, ignore_reinit_error=True, log_to_driver=False)
-    else:  # a local Ray instance, as wide as --jobs; its workers at the sweep's own priority, not Ray's nice 15
-        # (which starves them behind any busy process: 2 runs took 156 s on ray, 40 s on the local pool, with
-        # the cores loaded)
-        ray.init(num_cpus=max(1, jobs), ignore_reinit_error=True, include_dashboard=False, log_to_driver=False,
-                 _system_config={"worker_niceness": 0})
+    else:  # a new local Ray instance, as wide as --jobs (address "local": never a cluster `ray start` left
+        # running, which ray.init would join and then refuse num_cpus for); its workers at the sweep's own
+        # priority, not Ray's nice 15, which starves them behind any busy process (2 runs took 156 s on ray,
+        # 40 s on the local pool, with the cores loaded)
+        ray.init(address="local", num_cpus=max(1, jobs), ignore_reinit_error=True, include_dashboard=False,
+                 log_to_driver=False, _system_config={"worker_niceness": 0})
     try:
         task = ray.remote(num_cpus=1, max_retries=0)(worker)
         pending = {task.remote(r, cfg): (r, 0) for r in runs}

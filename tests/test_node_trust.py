@@ -433,6 +433,7 @@ class Stuck(Node):
     def __init__(self):
         super().__init__("vkd_test_stuck")
         threading.Thread(target=idle_helper, daemon=True).start()
+        print("ready", flush=True)  # here, not before run_node: its stop handlers are in by now
 
     def close(self):
         print("closing", flush=True)
@@ -445,6 +446,7 @@ class Busy(Node):  # its main thread stuck in a callback, in C, holding the GIL:
         super().__init__("vkd_test_busy")
         threading.Thread(target=idle_helper, daemon=True).start()
         self.create_timer(0.5, self.on_timer)
+        print("ready", flush=True)
 
     def on_timer(self):
         print("stuck", flush=True)
@@ -453,7 +455,6 @@ class Busy(Node):  # its main thread stuck in a callback, in C, holding the GIL:
 
 finish = None
 if sys.argv[1] == "busy":
-    print("ready", flush=True)
     sys.exit(spin.run_node("busy", Busy, []))
 if sys.argv[1] == "finish":  # a node with a clean-up of its own: stacks, but never cut short
     def finish(node, stop):
@@ -461,7 +462,6 @@ if sys.argv[1] == "finish":  # a node with a clean-up of its own: stacks, but ne
         time.sleep(4)
         print("finished", flush=True)
         return 0
-print("ready", flush=True)
 sys.exit(spin.run_node("stuck", Stuck, [], finish=finish))
 """
 

@@ -323,7 +323,8 @@ def test_hz_topic_info_and_node_info_match_the_publisher(procs, tmp_path):
     assert "Traceback" not in log
     rate, low, high, std, window = HZ_REPORT.findall(log)[-1]
     assert 10.0 <= float(rate) <= 30.0, log  # 20 Hz on a busy 2-core machine
-    assert float(low) <= 1 / float(rate) <= float(high) and float(std) < 0.05 and int(window) >= 20, log
+    # std over the whole window: one 1 s stall of a loaded core among 600 periods of 0.05 s is already 0.04
+    assert float(low) <= 1 / float(rate) <= float(high) and float(std) < 0.2 and int(window) >= 20, log
 
 
 @pytest.mark.ros

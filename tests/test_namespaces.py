@@ -123,6 +123,48 @@ def test_vkd_launch_runs_a_robot_in_its_namespace_on_the_shells_domain_until_ctr
     assert "/r1/vkd/observation -> /r1/head_node -> /r1/vkd/action" in log
 
 
+FAKE_ROS2 = """#!/bin/sh
+# stands in for `ros2 run ...`: a node that never comes up (discovery never completes)
+echo $$ >> "$(dirname "$0")/pids"
+exec sleep 300
+"""
+
+
+@pytest.mark.ros
+def test_ctrl_c_while_vkd_launch_waits_for_its_nodes_ends_it_at_once(procs, tmp_path):
+    """Start-up waits up to a minute for each discovery step; a Ctrl-C there ends the launch (exit 0, no
+    traceback) and the processes it started, instead of being held until the wait times out."""
+    import os
+    import shutil
+    import signal
+    import time
+
+    from conftest import wait_for
+
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir()
+    (bin_dir / "ros2").write_text(FAKE_ROS2)
+    (bin_dir / "ros2").chmod(0o755)
+    env = dict(os.environ, PATH=f"{bin_dir}{os.pathsep}{os.environ['PATH']}")
+    proc = procs.start([shutil.which("vkd"), "launch", "--env", ENV, "--head", "d8"], env=env)
+    wait_for(lambda: (bin_dir / "pids").is_file(), 60, what="vkd launch to start its env_node")
+    time.sleep(1.0)  # inside the wait for the env_node to be discovered
+    proc.send_signal(signal.SIGINT)
+    assert proc.wait(timeout=30) == 0, procs.log(proc)
+    log = procs.log(proc)
+    assert "stopped while waiting for the env_node to be discovered (Ctrl-C); both nodes ended" in log, log
+    assert "Traceback" not in log, log
+    for pid in (bin_dir / "pids").read_text().split():
+        wait_for(lambda: not os.path.exists(f"/proc/{pid}") or "zombie" in _state(pid), 10, what=f"process {pid} ended")
+
+
+def _state(pid: str) -> str:
+    try:
+        return open(f"/proc/{pid}/status").read().lower()
+    except OSError:
+        return "zombie"
+
+
 BAD_REMAPS = ["__ns:=/a//b", "__ns:=a", "__ns:=/1a", "__ns:=/a/", "__node:=bad-name", "vkd/action:=/a b"]
 
 

@@ -29,7 +29,7 @@ def _domain_of_shell() -> int:
 def run(args: argparse.Namespace) -> int:
     from vkd_env.topics import ACTION_TOPIC, OBS_TOPIC
     from vkd_policy import paths
-    from vkd_train.launch.ros_eval import RosLoop
+    from vkd_train.launch.ros_eval import LoopStopped, RosLoop
 
     from vkd_env.envs import spec
 
@@ -51,12 +51,21 @@ def run(args: argparse.Namespace) -> int:
     stop = StopFlag()  # set by a signal handler: lock-free (vkd_env.spin.StopFlag says why)
     previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
     where = f"{namespace} (ROS_DOMAIN_ID {domain})"
-    try:
-        loop = RosLoop(args.env, args.head, teacher, ckpt, seed=args.seed, episodes=args.episodes, domain=domain,
-                       namespace=namespace, env_params={"resend_s": 5.0})
-    except VkdError:
+    print(f"vkd launch: starting env_node and head_node in {where} (Ctrl-C stops)", flush=True)
+
+    def restore_handlers() -> None:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
+
+    try:  # start-up waits for discovery (up to a minute each); a Ctrl-C there ends it too
+        loop = RosLoop(args.env, args.head, teacher, ckpt, seed=args.seed, episodes=args.episodes, domain=domain,
+                       namespace=namespace, env_params={"resend_s": 5.0}, stop=stop.is_set)
+    except LoopStopped as stopped:
+        restore_handlers()
+        print(f"vkd launch: {stopped} (Ctrl-C); both nodes ended", flush=True)
+        return 0
+    except BaseException:
+        restore_handlers()
         raise
     loop.keep_logs = True
     name = loop.node.resolve_topic_name  # the names the nodes really use, resolved as rcl resolves them
@@ -79,8 +88,7 @@ def run(args: argparse.Namespace) -> int:
         loop.spin_until(show, 10.0 ** 9, "the episodes")
     finally:
         loop.close()
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+        restore_handlers()
     returns = [float(e["return"]) for e in loop.episodes]
     mean = f", mean return {sum(returns) / len(returns):.1f}" if returns else ""
     print(f"vkd launch: stopped after {len(returns)} episodes in {time.monotonic() - start:.0f} s{mean}", flush=True)

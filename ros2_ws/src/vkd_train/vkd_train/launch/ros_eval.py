@@ -21,13 +21,17 @@ from vkd_env.errors import VkdError
 from vkd_train.launch.processes import check_namespace, namespace_args, private_domain, ros2_command
 
 
+class LoopStopped(Exception):
+    """The loop's ``stop()`` became true while it waited (a Ctrl-C during start-up); its processes are ended."""
+
+
 class RosLoop:
     """env_node + head_node processes and an rclpy listener for episode results and diagnostics."""
 
     def __init__(self, env: str, head: str, teacher: str | Path, head_checkpoint: str | Path | None = None,
                  seed: int = 0, episodes: int = 0, domain: int | None = None, backend: str = "fused",
                  attach=None, env_params: dict | None = None, head_params: dict | None = None,
-                 namespace: str = "/"):
+                 namespace: str = "/", stop=None):
         """``attach(node)``, if given, is called with the listener node before any process starts (to add
         subscriptions of one's own, e.g. a per-step trace); its result is kept as ``self.attached``. With
         a listener attached, the loop restarts the episode (``vkd/reset``) once the listener has matched
@@ -35,7 +39,10 @@ class RosLoop:
         writer does not resend to a reader that matched late, and an episode can end before discovery does).
         ``env_params`` are more ``env_node`` parameters (e.g. ``{"resend_s": 30.0}``), ``head_params`` more
         ``head_node`` ones (e.g. ``{"input": "frames"}``). ``namespace``: both nodes and the listener run in
-        it (``-r __ns:=``), so loops in different namespaces share a domain without crossing over."""
+        it (``-r __ns:=``), so loops in different namespaces share a domain without crossing over.
+        ``stop()``, if given, is asked between spins of every wait (start-up's discovery included, up to a
+        minute each): once true, the wait raises :class:`LoopStopped` (the constructor ends its processes first)."""
+        self._stop = stop if stop is not None else (lambda: False)
         import rclpy
         from diagnostic_msgs.msg import DiagnosticArray
         from rclpy.node import Node
@@ -179,6 +186,8 @@ class RosLoop:
         while time.monotonic() < end:
             if predicate():
                 return
+            if self._stop():
+                raise LoopStopped(f"stopped while waiting for {what}")
             self.executor.spin_once(timeout_sec=0.05)
             for name, p in (("env_node", self.env_proc), ("head_node", self.head)):
                 if p is not None and p.poll() not in (None, 0):

@@ -151,19 +151,38 @@ def test_signals_mid_episode_leave_a_closed_readable_bag(procs, teacher, tmp_pat
     assert counts[bf.OBS] == counts[bf.FEATURES] == counts[bf.TRANSITION] == len(data)  # only completed steps
 
 
+def _group_gone(pgid: int) -> bool:
+    try:
+        os.killpg(pgid, 0)
+    except ProcessLookupError:
+        return True
+    return False
+
+
 @pytest.mark.ros
 @pytest.mark.slow
-def test_ctrl_c_on_vkd_record_closes_the_bag_without_a_traceback(procs, teacher, tmp_path):
+@pytest.mark.parametrize("how", ["Ctrl-C burst to the group", "SIGTERM to vkd record alone"])
+def test_ctrl_c_on_vkd_record_closes_the_bag_without_a_traceback(procs, teacher, tmp_path, how):
+    """A terminal's Ctrl-C reaches the whole group, and users press it repeatedly; a service manager's SIGTERM
+    reaches vkd record alone, which then stops both nodes itself. Either way: the bag closed with every
+    completed step, exit 130, no traceback, and no node left running."""
+    from conftest import wait_for
+
     out = tmp_path / "ctrl_c"
     rec = procs.start([VKD, "record", "--teacher", str(teacher), "--env", "cartpole", "--episodes", "200",
                        "--out", str(out), "--seed", "1"])
     _wait_steps(out, 200_000)
-    for _ in range(5):  # what a terminal does: every Ctrl-C goes to the whole foreground group
-        os.killpg(rec.pid, signal.SIGINT)
-        time.sleep(0.05)
+    if how.startswith("Ctrl-C"):
+        for _ in range(20):  # every Ctrl-C goes to the whole foreground group
+            os.killpg(rec.pid, signal.SIGINT)
+            time.sleep(0.005)
+    else:
+        rec.send_signal(signal.SIGTERM)
     log = procs.output(rec, timeout=60)
     assert rec.returncode == 130 and "was closed with every completed step" in log, log
-    assert "Traceback" not in log, log
+    for bad in ("Traceback", "KeyboardInterrupt"):
+        assert bad not in log, log
+    wait_for(lambda: _group_gone(rec.pid), 30, what="the recorder and env_node to end")
     data = dataset.load(out)
     assert len(data) > 64
 

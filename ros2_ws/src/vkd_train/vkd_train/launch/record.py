@@ -27,8 +27,6 @@ from vkd_train.launch.processes import check_namespace, namespace_args, private_
 def run(args: argparse.Namespace) -> int:
     import json
 
-    from tqdm import tqdm
-
     from vkd_policy import load_policy
 
     out, teacher = Path(args.out), Path(args.teacher)
@@ -57,6 +55,24 @@ def run(args: argparse.Namespace) -> int:
                                        | ({"min_steps": steps} if steps else {})).encode()).decode()
     ros2 = ros2_command()
     ns = namespace_args(check_namespace(getattr(args, "namespace", "/")))
+    from vkd_env.spin import StopFlag  # here: this module imports without rclpy
+
+    # Ctrl-C (a terminal sends it to the whole group, often several times) and SIGTERM only set a flag, from
+    # before the first process starts: the wait below then stops both nodes and waits for the recorder to close
+    # the bag, however many signals follow (a KeyboardInterrupt could land inside that clean-up)
+    stop = StopFlag()
+    previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        return _record(args, teacher, out, steps, env, prov, ros2, ns, stop)
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+def _record(args, teacher: Path, out: Path, steps, env: dict, prov: str, ros2: str, ns: list, stop) -> int:
+    """Start the recorder and env_node, follow the recorder to the end (or to ``stop``); the exit code."""
+    from tqdm import tqdm
+
     recorder = subprocess.Popen([ros2, "run", "vkd_train", "recorder", "--ros-args", *ns, "-p", f"teacher:={teacher}",
                                  "-p", f"out:={out}", "-p", f"episodes:={args.episodes}", "-p", f"min_steps:={steps or 0}",
                                  "-p", f"provenance_b64:={prov}"],
@@ -82,28 +98,29 @@ def run(args: argparse.Namespace) -> int:
     reader = threading.Thread(target=follow, daemon=True)
     reader.start()
     try:
+        while recorder.poll() is None and not stop.is_set():
+            stop.wait(0.2)
+        if stop.is_set():
+            # the recorder treats any number of SIGINTs as one (a terminal's have reached it already); SIGTERM
+            # to this process alone reaches neither node, so both are told here
+            for p in (recorder, env_node):
+                if p.poll() is None:
+                    p.send_signal(signal.SIGINT)
+            code = recorder.wait()
+            reader.join(timeout=5)
+            bar.close()
+            if code == 0:
+                print(f"vkd record: interrupted; {out} was closed with every completed step (`vkd bag info {out}`)",
+                      file=sys.stderr)
+            else:
+                print(f"vkd record: interrupted; the recorder exited with code {code}:\n{''.join(lines[-8:])}"
+                      f"run `vkd bag repair {out}` if the bag does not read", file=sys.stderr)
+            try:
+                env_node.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                env_node.kill()
+            return 130
         code = recorder.wait()
-    except KeyboardInterrupt:
-        # More Ctrl-C's (a terminal sends each to the whole group) must not cut short the wait for
-        # the recorder closing the bag; the recorder itself treats any number of them as one.
-        signal.signal(signal.SIGINT, signal.SIG_IGN)
-        for p in (recorder, env_node):
-            if p.poll() is None:
-                p.send_signal(signal.SIGINT)
-        code = recorder.wait()
-        reader.join(timeout=5)
-        bar.close()
-        if code == 0:
-            print(f"vkd record: interrupted; {out} was closed with every completed step (`vkd bag info {out}`)",
-                  file=sys.stderr)
-        else:
-            print(f"vkd record: interrupted; the recorder exited with code {code}:\n{''.join(lines[-8:])}"
-                  f"run `vkd bag repair {out}` if the bag does not read", file=sys.stderr)
-        try:
-            env_node.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            env_node.kill()
-        return 130
     finally:
         reader.join(timeout=5)
         bar.close()

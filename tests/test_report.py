@@ -2,6 +2,8 @@
 the budget study's CI, smallest solved budget and the three claims decide as documented."""
 from __future__ import annotations
 
+import csv
+import io
 import json
 import shutil
 import subprocess
@@ -179,3 +181,26 @@ def test_a_report_of_a_task_without_a_builtin_threshold_renders(tmp_path):
     out = rp.report(rows, tmp_path / "out")
     assert out["table2"] and all(r["env"] == "toyenv:ToyReach-v0" for r in out["table2"])
     assert "toyenv:ToyReach-v0" in (tmp_path / "out/table2.md").read_text()
+
+
+def test_seed_sets_the_bootstrap_of_every_ci_and_only_it(tmp_path):
+    """`vkd report --seed N`: the same seed gives the same bytes; another seed other CI bounds (the bootstrap's
+    resampling) and the same means; the default is the committed reports' seed 0."""
+    raw = ROOT / "docs/results/budget/raw"
+    outs = {}
+    for name, extra in (("default", ()), ("zero", ("--seed", "0")), ("seven", ("--seed", "7")), ("again", ("--seed", "7"))):
+        done = subprocess.run([*VKD, "report", str(raw), "--out", str(tmp_path / name), *extra], capture_output=True,
+                              text=True, timeout=300)
+        assert done.returncode == 0, done.stderr
+        outs[name] = {f: (tmp_path / name / f).read_text() for f in ("table2.csv", "budget.csv")}
+    assert outs["default"] == outs["zero"] and outs["seven"] == outs["again"]
+    for f in ("table2.csv", "budget.csv"):
+        assert outs["zero"][f] == (raw.parent / f).read_text()  # the committed tables are seed 0's
+        zero, seven = (list(csv.DictReader(io.StringIO(outs[k][f]))) for k in ("zero", "seven"))
+        assert [r["ci_low"] for r in zero] != [r["ci_low"] for r in seven], f
+        mean = "selected_mean" if f == "table2.csv" else "mean"
+        assert [r[mean] for r in zero] == [r[mean] for r in seven], f
+    bad = subprocess.run([*VKD, "report", str(raw), "--out", str(tmp_path / "bad"), "--seed", "-1"],
+                         capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and "--seed" in bad.stderr and "Traceback" not in bad.stderr
+    assert not (tmp_path / "bad").exists()

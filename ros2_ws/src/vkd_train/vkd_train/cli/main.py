@@ -320,6 +320,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("report", help="tables (Markdown, CSV) and figures from a results folder")
     p.add_argument("results_dir", help="a sweep's results folder (runs/<name>), or any folder of result.json files")
     p.add_argument("--out", required=True, help="directory for report.md, tables (.md, .csv) and figures (.png)")
+    p.add_argument("--seed", type=COUNT, default=0,
+                   help="seed of the bootstrap resampling behind every 95 %% CI (default 0, as the committed reports)")
     p.set_defaults(func=_target("vkd_train.learn.robustness:run_report"))  # robustness cells, else report.run
 
     p = sub.add_parser("bench", help="side-by-side speed benchmarks, with ratios")

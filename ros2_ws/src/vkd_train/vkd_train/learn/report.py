@@ -149,8 +149,8 @@ def _budget_of(r: dict):
     return "full" if r["budget"] is None else int(r["budget"])
 
 
-def budget_table(rows: list[dict]) -> list[dict]:
-    """One row per (env, head, budget) of every head that has a reduced-budget run."""
+def budget_table(rows: list[dict], seed: int = 0) -> list[dict]:
+    """One row per (env, head, budget) of every head that has a reduced-budget run (``seed``: the CIs' resampling)."""
     heads = {(r["env"], r["head"]) for r in rows if r["budget"] is not None}
     out = []
     for env in _envs(rows):
@@ -164,7 +164,7 @@ def budget_table(rows: list[dict]) -> list[dict]:
                 groups = defaultdict(list)
                 for r in rs:
                     groups[r["teacher_seed"]].append(r["selected"])
-                lo, hi = cluster_ci(groups)
+                lo, hi = cluster_ci(groups, seed=seed)
                 out.append({"env": env, "head": head, "budget": b,
                             "steps": float(np.mean([r["dataset"]["steps"] for r in rs])), "n": len(rs),
                             "teachers": len(groups), "mean": float(vals.mean()),
@@ -338,7 +338,7 @@ def markdown_claims(cl: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def tables(rows: list[dict]) -> tuple[list[dict], list[dict]]:
+def tables(rows: list[dict], seed: int = 0) -> tuple[list[dict], list[dict]]:
     full = [r for r in rows if r["budget"] is None]
     by = defaultdict(list)
     for r in full:
@@ -352,7 +352,7 @@ def tables(rows: list[dict]) -> tuple[list[dict], list[dict]]:
                 continue
             sel = np.array([r["selected"] for r in rs])
             fin = np.array([r["final"] for r in rs])
-            lo, hi = bootstrap_ci(sel)
+            lo, hi = bootstrap_ci(sel, seed=seed)
             mine = {(r["teacher_seed"], r["replica"]): r["selected"] for r in rs}
             p = paired_test(mine, d8) if head != "d8" else float("nan")
             t2.append({"env": env, "head": head, "n": len(rs), "selected_mean": sel.mean(), "selected_sd": sel.std(ddof=1) if len(rs) > 1 else 0.0,
@@ -467,7 +467,9 @@ def _scope(rows: list[dict]) -> str:
             f"replicas {len({r['replica'] for r in rows})}")
 
 
-def report(root: str | Path, out: str | Path) -> dict:
+def report(root: str | Path, out: str | Path, seed: int = 0) -> dict:
+    """Tables, budget study, claims and figures of the results under ``root`` into ``out``; ``seed``: the
+    bootstrap resampling of every CI (0, as the committed reports)."""
     root, out = Path(root), Path(out)
     if not root.is_dir():
         raise VkdError(f"{root} is not a directory", "pass the `out` folder of a sweep (e.g. runs/paper_main)")
@@ -475,8 +477,8 @@ def report(root: str | Path, out: str | Path) -> dict:
     if not rows:
         raise VkdError(f"no result.json under {root}", "run `vkd sweep CONFIG` (or `vkd distill`) first")
     out.mkdir(parents=True, exist_ok=True)
-    t2, t3 = tables(rows)
-    bt = budget_table(rows)
+    t2, t3 = tables(rows, seed)
+    bt = budget_table(rows, seed)
     cl = claims(rows, bt)
     written, missing = [], []
     if t2:
@@ -545,7 +547,7 @@ def _order(s: str) -> float:
     return float("inf") if not s.isdigit() else int(s)
 
 
-def finetune_report(root: Path, out: Path) -> dict:
+def finetune_report(root: Path, out: Path, seed: int = 0) -> dict:
     """``finetune.md`` / ``finetune.csv`` (return at the start and the end, env steps to the threshold)
     and ``finetune.png`` (curves with 95 % CI bands over teachers x replicas)."""
     rows = collect_finetune(root)
@@ -563,7 +565,7 @@ def finetune_report(root: Path, out: Path) -> dict:
             for r in rs:
                 by[r["teacher_seed"]].append(key(r))
             vals = [v for vs in by.values() for v in vs]
-            return float(np.mean(vals)), *cluster_ci(by)
+            return float(np.mean(vals)), *cluster_ci(by, seed=seed)
 
         s_mean, s_lo, s_hi = ci(lambda r: r["curve"][0]["mean"])
         f_mean, f_lo, f_hi = ci(lambda r: r["final"])
@@ -586,7 +588,7 @@ def finetune_report(root: Path, out: Path) -> dict:
                      f"{steps} | {t['env_steps_per_s_median']:.0f} |")
     md = "\n".join(lines)
     (out / "finetune.md").write_text(md + "\n")
-    finetune_figure(rows, out / "finetune.png")
+    finetune_figure(rows, out / "finetune.png", seed)
     page = ["# Warm start: PPO from distilled students", "", f"From {len(rows)} `vkd finetune` runs under `{root}`.", "",
             md, "", "Return at start: the curve's first point (greedy, before any update); after RL: the final evaluation. "
             "Env steps to threshold: the first curve point whose greedy return reaches the solved threshold "
@@ -596,7 +598,7 @@ def finetune_report(root: Path, out: Path) -> dict:
     return {"runs": len(rows), "table": table, "markdown": md}
 
 
-def finetune_figure(rows: list[dict], path: Path) -> None:
+def finetune_figure(rows: list[dict], path: Path, seed: int = 0) -> None:
     labels, envs = LABELS, _envs(rows)
     import matplotlib
 
@@ -620,7 +622,7 @@ def finetune_figure(rows: list[dict], path: Path) -> None:
                         if k < len(r["curve"]):
                             by[r["teacher_seed"]].append(r["curve"][k]["mean"])
                     vals = [v for vs in by.values() for v in vs]
-                    lo, hi = cluster_ci(by)
+                    lo, hi = cluster_ci(by, seed=seed)
                     means.append(np.mean(vals)), lows.append(lo), highs.append(hi)
                 line = ax.plot(xs, means, marker=".", label=_start_label(start))[0]
                 if not any(np.isnan(lows)):
@@ -641,11 +643,11 @@ def run(args: argparse.Namespace) -> int:
     root = Path(args.results_dir)
     finetune = collect_finetune(root) if root.is_dir() else []
     if finetune and not collect(root):  # a folder of `vkd finetune` runs
-        w = finetune_report(root, Path(args.out))
+        w = finetune_report(root, Path(args.out), args.seed)
         print(w["markdown"])
         print(f"\nwrote {args.out}/report.md, finetune (.md, .csv) and finetune.png from {w['runs']} fine-tuning runs")
         return 0
-    r = report(args.results_dir, args.out)
+    r = report(args.results_dir, args.out, args.seed)
     if finetune:  # a folder that mixes kinds: those are not in these tables
         print(f"note: {len(finetune)} vkd finetune results under {root} are not in this report; run "
               "`vkd report` on their own folder", file=sys.stderr)

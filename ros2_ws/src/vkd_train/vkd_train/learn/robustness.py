@@ -345,10 +345,10 @@ def _order(name: str, rows: list[dict]):
     return rank, s["shots"] if s["axis"] == "shots" else s["depol"], s["device_model"]
 
 
-def table(rows: list[dict]) -> list[dict]:
+def table(rows: list[dict], seed: int = 0) -> list[dict]:
     """Per env, head and setting: the mean over teachers of each teacher's mean return, a 95 % bootstrap CI
     over teachers (:func:`vkd_train.learn.report.cluster_ci`), and the change against the exact read-out
-    paired by teacher."""
+    paired by teacher. ``seed``: the CIs' resampling."""
     from vkd_train.learn.report import HEAD_ORDER, _envs, cluster_ci
 
     groups = defaultdict(dict)
@@ -362,7 +362,7 @@ def table(rows: list[dict]) -> list[dict]:
             for name in names:
                 by = groups[(env, head, name)]
                 means = {t: float(r["mean"]) for t, r in by.items()}
-                lo, hi = cluster_ci({t: [m] for t, m in means.items()})
+                lo, hi = cluster_ci({t: [m] for t, m in means.items()}, seed=seed)
                 paired = [means[t] - float(exact[t]["mean"]) for t in means if t in exact]
                 first = next(iter(by.values()))
                 out.append({"env": env, "head": head, "setting": name, "axis": first["setting"]["axis"],
@@ -472,7 +472,7 @@ def run_report(args: argparse.Namespace) -> int:
     root = Path(args.results_dir)
     cells = collect(root) if root.is_dir() else []
     if cells and not sweep_report.collect(root) and not sweep_report.collect_finetune(root):
-        w = report(root, Path(args.out))
+        w = report(root, Path(args.out), args.seed)
         print(w["markdown"])
         print(f"\nwrote {args.out}/report.md, robustness (.md, .csv) and robustness.png from {w['cells']} cells")
         return 0
@@ -483,7 +483,7 @@ def run_report(args: argparse.Namespace) -> int:
     return code
 
 
-def report(root: Path, out: Path) -> dict:
+def report(root: Path, out: Path, seed: int = 0) -> dict:
     """``robustness.md`` / ``robustness.csv`` and ``robustness.png`` in ``out``, with ``report.md``."""
     from vkd_train.learn.report import _write_csv
 
@@ -491,7 +491,7 @@ def report(root: Path, out: Path) -> dict:
     if not rows:
         raise VkdError(f"no robustness result.json under {root}", "run `vkd robustness CONFIG` first")
     out.mkdir(parents=True, exist_ok=True)
-    tab = table(rows)
+    tab = table(rows, seed)
     _write_csv(out / "robustness.csv", tab)
     md = markdown(tab)
     (out / "robustness.md").write_text(md + "\n")

@@ -151,14 +151,6 @@ def test_signals_mid_episode_leave_a_closed_readable_bag(procs, teacher, tmp_pat
     assert counts[bf.OBS] == counts[bf.FEATURES] == counts[bf.TRANSITION] == len(data)  # only completed steps
 
 
-def _group_gone(pgid: int) -> bool:
-    try:
-        os.killpg(pgid, 0)
-    except ProcessLookupError:
-        return True
-    return False
-
-
 @pytest.mark.ros
 @pytest.mark.slow
 @pytest.mark.parametrize("how", ["Ctrl-C burst to the group", "SIGTERM to vkd record alone"])
@@ -166,12 +158,16 @@ def test_ctrl_c_on_vkd_record_closes_the_bag_without_a_traceback(procs, teacher,
     """A terminal's Ctrl-C reaches the whole group, and users press it repeatedly; a service manager's SIGTERM
     reaches vkd record alone, which then stops both nodes itself. Either way: the bag closed with every
     completed step, exit 130, no traceback, and no node left running."""
+    import psutil
+
     from conftest import wait_for
 
     out = tmp_path / "ctrl_c"
     rec = procs.start([VKD, "record", "--teacher", str(teacher), "--env", "cartpole", "--episodes", "200",
                        "--out", str(out), "--seed", "1"])
     _wait_steps(out, 200_000)
+    nodes = psutil.Process(rec.pid).children(recursive=True)  # both `ros2 run`s and the nodes they started
+    assert len(nodes) >= 2, nodes
     if how.startswith("Ctrl-C"):
         for _ in range(20):  # every Ctrl-C goes to the whole foreground group
             os.killpg(rec.pid, signal.SIGINT)
@@ -182,7 +178,8 @@ def test_ctrl_c_on_vkd_record_closes_the_bag_without_a_traceback(procs, teacher,
     assert rec.returncode == 130 and "was closed with every completed step" in log, log
     for bad in ("Traceback", "KeyboardInterrupt"):
         assert bad not in log, log
-    wait_for(lambda: _group_gone(rec.pid), 30, what="the recorder and env_node to end")
+    wait_for(lambda: not any(p.is_running() and p.status() != psutil.STATUS_ZOMBIE for p in nodes), 30,
+             what="the recorder and env_node to end")
     data = dataset.load(out)
     assert len(data) > 64
 

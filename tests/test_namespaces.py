@@ -9,6 +9,7 @@ name) on different seeds, and a listener in the root namespace sees no vkd traff
 from __future__ import annotations
 
 from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
 
 import pytest
 
@@ -152,8 +153,12 @@ def test_ctrl_c_while_vkd_launch_waits_for_its_nodes_ends_it_at_once(procs, tmp_
     proc.send_signal(signal.SIGINT)
     assert proc.wait(timeout=30) == 0, procs.log(proc)
     log = procs.log(proc)
-    assert "stopped while waiting for the env_node to be discovered (Ctrl-C); both nodes ended" in log, log
+    assert "stopped while waiting for the env_node to be discovered (a stop signal); the nodes it started are " \
+           "ended, their logs in " in log, log
     assert "Traceback" not in log, log
+    logs = Path(log.split("their logs in ")[1].split()[0])
+    assert logs.is_dir() and any(logs.iterdir()), log  # kept: a stuck start-up is what they explain
+    shutil.rmtree(logs)
     for pid in (bin_dir / "pids").read_text().split():
         wait_for(lambda: not os.path.exists(f"/proc/{pid}") or "zombie" in _state(pid), 10, what=f"process {pid} ended")
 

@@ -194,12 +194,29 @@ def test_seed_sets_the_bootstrap_of_every_ci_and_only_it(tmp_path):
         assert done.returncode == 0, done.stderr
         outs[name] = {f: (tmp_path / name / f).read_text() for f in ("table2.csv", "budget.csv")}
     assert outs["default"] == outs["zero"] and outs["seven"] == outs["again"]
+    assert "Bootstrap seed of every CI: 7" in (tmp_path / "seven/report.md").read_text()
+    assert "seed of every CI" not in (tmp_path / "zero/report.md").read_text()
     for f in ("table2.csv", "budget.csv"):
         assert outs["zero"][f] == (raw.parent / f).read_text()  # the committed tables are seed 0's
         zero, seven = (list(csv.DictReader(io.StringIO(outs[k][f]))) for k in ("zero", "seven"))
         assert [r["ci_low"] for r in zero] != [r["ci_low"] for r in seven], f
         mean = "selected_mean" if f == "table2.csv" else "mean"
         assert [r[mean] for r in zero] == [r[mean] for r in seven], f
+    # the fine-tuning and robustness reports draw their CIs with it too
+    for kind, folder, table, low, mean in (("finetune", ROOT / "docs/results/finetune", "finetune.csv", "final_ci_low",
+                                            "final_mean"),
+                                           ("robustness", ROOT / "docs/results/robustness", "robustness.csv", "ci_low",
+                                            "mean")):
+        got = {}
+        for seed in ("0", "7"):
+            done = subprocess.run([*VKD, "report", str(folder / "raw"), "--out", str(tmp_path / f"{kind}{seed}"),
+                                   "--seed", seed], capture_output=True, text=True, timeout=300)
+            assert done.returncode == 0, done.stderr
+            got[seed] = list(csv.DictReader(io.StringIO((tmp_path / f"{kind}{seed}" / table).read_text())))
+        assert (tmp_path / f"{kind}0" / table).read_text() == (folder / table).read_text(), kind
+        assert [r[low] for r in got["0"]] != [r[low] for r in got["7"]], kind
+        assert [r[mean] for r in got["0"]] == [r[mean] for r in got["7"]], kind
+        assert "seed of every CI: 7" in (tmp_path / f"{kind}7/report.md").read_text(), kind
     bad = subprocess.run([*VKD, "report", str(raw), "--out", str(tmp_path / "bad"), "--seed", "-1"],
                          capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "--seed" in bad.stderr and "Traceback" not in bad.stderr

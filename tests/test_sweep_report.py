@@ -74,6 +74,34 @@ print("nice", os.nice(0), *sorted(s["nice"] for s in statuses))
 """
 
 
+def test_a_local_ray_is_always_a_new_instance_never_a_running_cluster(monkeypatch):
+    """Without --ray-address or RAY_ADDRESS the sweep starts its own Ray (address "local"): with no address,
+    ray.init joins a cluster that `ray start` left running, then refuses num_cpus (a ValueError)."""
+    import ray
+    from vkd_train.learn.sweep import execute
+
+    calls = []
+
+    class Stop(Exception):
+        pass
+
+    def fake_init(**kwargs):
+        calls.append(kwargs)
+        raise Stop
+
+    monkeypatch.delenv("RAY_ADDRESS", raising=False)
+    monkeypatch.setattr(ray, "is_initialized", lambda: False)
+    monkeypatch.setattr(ray, "init", fake_init)
+    with pytest.raises(Stop):
+        next(execute([0], {}, "ray", 3))
+    assert calls[0]["address"] == "local" and calls[0]["num_cpus"] == 3, calls
+    assert calls[0]["_system_config"] == {"worker_niceness": 0}, calls
+    monkeypatch.setenv("RAY_ADDRESS", "10.0.0.1:6379")  # a cluster named: joined as it is
+    with pytest.raises(Stop):
+        next(execute([0], {}, "ray", 3))
+    assert calls[1] == {"address": "10.0.0.1:6379", "ignore_reinit_error": True, "log_to_driver": False}, calls
+
+
 @pytest.mark.slow
 def test_a_local_ray_runs_its_workers_at_the_sweep_s_own_priority(tmp_path):
     """Ray starts its workers at nice 15 unless told otherwise; behind any busy process they then starve (two

@@ -3,8 +3,9 @@
 Starts ``recorder`` and ``env_node`` as real ROS 2 processes (``ros2 run``) in lockstep, on a
 private DDS domain (``--domain-id``, default: one in 51..100 derived from the process id) so
 no other node on your network can answer or disturb the recording, shows a progress bar per
-episode, and prints what was recorded. Ctrl-C stops both cleanly: the bag keeps every completed
-step.
+episode, and prints what was recorded. Ctrl-C (any number of them) or SIGTERM stops both cleanly: the bag
+keeps every completed step. The nodes run in their own process groups, stopped by this command, so a stop
+reaches each node itself whichever ``ros2`` started it.
 """
 from __future__ import annotations
 
@@ -65,8 +66,19 @@ def run(args: argparse.Namespace) -> int:
     try:
         return _record(args, teacher, out, steps, env, prov, ros2, ns, stop)
     finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+        for sig, handler in previous.items():  # after a stop, the tail of a burst must not raise at exit
+            signal.signal(sig, signal.SIG_IGN if stop.is_set() else handler)
+
+
+#: how long a stopped recorder may take to close its bag before it is killed (the bag then needs a repair)
+CLOSE_WAIT_S = 120.0
+
+
+def _stop_group(p: subprocess.Popen, sig: int) -> None:
+    try:
+        os.killpg(p.pid, sig)  # the node and the `ros2 run` that started it
+    except ProcessLookupError:
+        pass
 
 
 def _record(args, teacher: Path, out: Path, steps, env: dict, prov: str, ros2: str, ns: list, stop) -> int:
@@ -76,12 +88,14 @@ def _record(args, teacher: Path, out: Path, steps, env: dict, prov: str, ros2: s
     recorder = subprocess.Popen([ros2, "run", "vkd_train", "recorder", "--ros-args", *ns, "-p", f"teacher:={teacher}",
                                  "-p", f"out:={out}", "-p", f"episodes:={args.episodes}", "-p", f"min_steps:={steps or 0}",
                                  "-p", f"provenance_b64:={prov}"],
-                                env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+                                env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                                start_new_session=True)
     env_log = tempfile.NamedTemporaryFile("w+", prefix="vkd-record-env_node-", suffix=".log", delete=False)
     with env_log:  # a file, not an unread pipe: a full pipe would block the env node
         env_node = subprocess.Popen([ros2, "run", "vkd_env", "env_node", "--ros-args", *ns, "-p", f"env:={args.env}",
                                      "-p", f"seed:={args.seed}", "-p", f"episodes:={args.episodes}"],
-                                    env=env, stdin=subprocess.DEVNULL, stdout=env_log, stderr=subprocess.STDOUT)
+                                    env=env, stdin=subprocess.DEVNULL, stdout=env_log, stderr=subprocess.STDOUT,
+                                    start_new_session=True)
     bar = tqdm(total=steps or args.episodes, desc=f"record {out.name}", unit="step" if steps else "ep")
     lines: list[str] = []
     returns: list[float] = []
@@ -100,13 +114,17 @@ def _record(args, teacher: Path, out: Path, steps, env: dict, prov: str, ros2: s
     try:
         while recorder.poll() is None and not stop.is_set():
             stop.wait(0.2)
-        if stop.is_set():
-            # the recorder treats any number of SIGINTs as one (a terminal's have reached it already); SIGTERM
-            # to this process alone reaches neither node, so both are told here
+        if recorder.poll() is None:  # stopped while recording (a stop after the recorder finished changes nothing)
+            # the nodes are in groups of their own: a terminal's Ctrl-C reached this process only, so each
+            # node is told here (the recorder treats any number of SIGINTs as one)
             for p in (recorder, env_node):
                 if p.poll() is None:
-                    p.send_signal(signal.SIGINT)
-            code = recorder.wait()
+                    _stop_group(p, signal.SIGINT)
+            try:
+                code = recorder.wait(timeout=CLOSE_WAIT_S)
+            except subprocess.TimeoutExpired:
+                _stop_group(recorder, signal.SIGKILL)
+                code = recorder.wait()
             reader.join(timeout=5)
             bar.close()
             if code == 0:
@@ -118,7 +136,9 @@ def _record(args, teacher: Path, out: Path, steps, env: dict, prov: str, ros2: s
             try:
                 env_node.wait(timeout=20)
             except subprocess.TimeoutExpired:
-                env_node.kill()
+                _stop_group(env_node, signal.SIGKILL)
+                env_node.wait()
+            Path(env_log.name).unlink(missing_ok=True)
             return 130
         code = recorder.wait()
     finally:
@@ -126,11 +146,11 @@ def _record(args, teacher: Path, out: Path, steps, env: dict, prov: str, ros2: s
         bar.close()
     if env_node.poll() is None:
         if steps:
-            env_node.send_signal(signal.SIGINT)  # it serves forever in --steps mode
+            _stop_group(env_node, signal.SIGINT)  # it serves forever in --steps mode
         try:
             env_node.wait(timeout=10)
         except subprocess.TimeoutExpired:
-            env_node.send_signal(signal.SIGINT)
+            _stop_group(env_node, signal.SIGINT)
             env_node.wait(timeout=10)
     if code != 0:
         tail = "".join(lines[-8:])

@@ -62,7 +62,8 @@ def run(args: argparse.Namespace) -> int:
                        namespace=namespace, env_params={"resend_s": 5.0}, stop=stop.is_set)
     except LoopStopped as stopped:
         restore_handlers()
-        print(f"vkd launch: {stopped} (Ctrl-C); both nodes ended", flush=True)
+        print(f"vkd launch: {stopped} (a stop signal); the nodes it started are ended, their logs in {stopped.log_dir}",
+              flush=True)
         return 0
     except BaseException:
         restore_handlers()

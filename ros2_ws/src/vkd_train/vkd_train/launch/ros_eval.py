@@ -22,7 +22,11 @@ from vkd_train.launch.processes import check_namespace, namespace_args, private_
 
 
 class LoopStopped(Exception):
-    """The loop's ``stop()`` became true while it waited (a Ctrl-C during start-up); its processes are ended."""
+    """The loop's ``stop()`` became true while it waited (a Ctrl-C during start-up); its processes are ended.
+    Raised by the constructor, it carries ``log_dir``: the nodes' logs, kept (a stuck start-up is what they
+    explain)."""
+
+    log_dir = None
 
 
 class RosLoop:
@@ -87,8 +91,8 @@ class RosLoop:
             from_env = [s for s in self.node.subscriptions if not s.topic_name.endswith(("/action", "/diagnostics"))]
             self.spin_until(lambda: all(s.get_publisher_count() >= 1 for s in from_env), 60,
                             "the listeners to match the env_node")
-        except BaseException:
-            self.close()
+        except BaseException as error:
+            self._close_after(error)
             raise
         self.head = self.start_head()
         self.first_episode = 0
@@ -101,8 +105,8 @@ class RosLoop:
                 self.spin_until(lambda: all(s.get_publisher_count() >= 1 for s in to_head) and all(heard.values()), 60,
                                 "the listeners to match the head_node and hear an answer")
                 self.first_episode = self.restart_episode()
-            except BaseException:
-                self.close()
+            except BaseException as error:
+                self._close_after(error)
                 raise
 
     def restart_episode(self, timeout: float = 30.0) -> int:
@@ -186,7 +190,7 @@ class RosLoop:
         while time.monotonic() < end:
             if predicate():
                 return
-            if self._stop():
+            if self._stop() and not predicate():  # (a stop the predicate itself answers is its own end)
                 raise LoopStopped(f"stopped while waiting for {what}")
             self.executor.spin_once(timeout_sec=0.05)
             for name, p in (("env_node", self.env_proc), ("head_node", self.head)):
@@ -197,6 +201,12 @@ class RosLoop:
                 if time.monotonic() - env_gone > 5.0:
                     raise VkdError(f"env_node finished, but {what} never arrived\n{self.state()}")
         raise VkdError(f"timed out after {timeout:.0f} s waiting for {what}\n{self.state()}")
+
+    def _close_after(self, error: BaseException) -> None:
+        if isinstance(error, LoopStopped):
+            self.keep_logs = True
+            error.log_dir = self.log_dir
+        self.close()
 
     def close(self) -> None:
         procs = [p for p in (self.env_proc, self.head) if p is not None]

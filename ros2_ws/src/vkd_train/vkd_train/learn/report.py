@@ -500,6 +500,8 @@ def report(root: str | Path, out: str | Path, seed: int = 0) -> dict:
         missing.append("the budget claims need Classical D8 at the full budget and at reduced budgets")
     pics = figures(rows, t2, bt, out)
     page = ["# vkd results", "", f"From {len(rows)} runs under `{root}` ({_scope(rows)}).", ""]
+    if seed:  # the committed reports are seed 0's; any other is said
+        page += [f"Bootstrap seed of every CI: {seed} (`vkd report --seed`).", ""]
     if missing:
         page += ["**Missing**: " + "; ".join(missing) + ".", ""]
     if t2:
@@ -589,7 +591,8 @@ def finetune_report(root: Path, out: Path, seed: int = 0) -> dict:
     md = "\n".join(lines)
     (out / "finetune.md").write_text(md + "\n")
     finetune_figure(rows, out / "finetune.png", seed)
-    page = ["# Warm start: PPO from distilled students", "", f"From {len(rows)} `vkd finetune` runs under `{root}`.", "",
+    page = ["# Warm start: PPO from distilled students", "", f"From {len(rows)} `vkd finetune` runs under `{root}`"
+            + (f" (bootstrap seed of every CI: {seed})." if seed else "."), "",
             md, "", "Return at start: the curve's first point (greedy, before any update); after RL: the final evaluation. "
             "Env steps to threshold: the first curve point whose greedy return reaches the solved threshold "
             "(runs that never did are left out of the median and counted in 'Reached'). 95 % CI: cluster bootstrap "

@@ -499,7 +499,7 @@ def report(root: Path, out: Path, seed: int = 0) -> dict:
     episodes = sorted({r["episodes"] for r in rows})
     page = ["# Robustness: distilled VQC heads read out as hardware would", "",
             f"From {len(rows)} cells under `{root}` ({', '.join(map(str, episodes))} episodes each, seeds "
-            f"{rows[0]['seed']}..).", "", md, "",
+            f"{rows[0]['seed']}..{f'; bootstrap seed of every CI: {seed}' if seed else ''}).", "", md, "",
             "Return: the mean over teachers of each teacher's mean return; 95 % CI: bootstrap over teachers (10 000 "
             "resamples, none with fewer than 3); change vs exact: the mean over teachers of (this read-out's mean - the "
             "exact read-out's mean), paired by teacher. Noise: depolarising with that probability after every 1- and "

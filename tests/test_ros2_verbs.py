@@ -229,6 +229,15 @@ def test_install_shim_points_the_installed_copy_at_the_verbs(tmp_path):
     done = subprocess.run([str(venv / "bin" / "ros2"), "lifecycle", "--help"], capture_output=True, text=True,
                           env=env, timeout=30)
     assert done.returncode == 0 and "nodes" in done.stdout and "set" in done.stdout, done.stdout + done.stderr
+    # another checkout's vkd ros2 on the path (its venv active in this shell) is no real ros2cli: installed anyway
+    other = tmp_path / "other" / "bin"
+    other.mkdir(parents=True)
+    (other / "ros2").write_text(installed)
+    (other / "ros2").chmod(0o755)
+    (venv / "bin" / "ros2").unlink()
+    done = subprocess.run(["bash", str(ROOT / "tools" / "install_shim.sh"), str(venv)], capture_output=True, text=True,
+                          env=dict(env, PATH=f"{other}:/usr/bin:/bin"), timeout=60)
+    assert done.returncode == 0 and "installed" in done.stdout and (venv / "bin" / "ros2").is_file(), done.stdout
 
 
 # -- against real nodes ------------------------------------------------------------------------------

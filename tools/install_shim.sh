@@ -13,7 +13,10 @@ if "$venv/bin/python" -c "import ros2cli" 2>/dev/null; then
     real_ros2="ros2cli in the venv"
 else
     while IFS= read -r candidate; do
-        if [ "$candidate" != "$(cd "$venv/bin" && pwd)/ros2" ]; then real_ros2="$candidate"; break; fi
+        [ "$candidate" = "$(cd "$venv/bin" && pwd)/ros2" ] && continue
+        # another checkout's vkd ros2 (its venv active in this shell) is no real ros2cli, as tools/ros2 decides too
+        head -c 4096 "$candidate" 2>/dev/null | grep -qF "vkd's stand-in for the ROS 2 CLI" && continue
+        real_ros2="$candidate"; break
     done < <(type -ap ros2 2>/dev/null || true)
 fi
 if [ -n "$real_ros2" ]; then

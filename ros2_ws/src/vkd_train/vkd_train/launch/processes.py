@@ -16,6 +16,14 @@ LOCK_DIR = "/tmp"
 _claimed: dict[int, int] = {}  # domain -> the fd of its lock file, held while this process lives
 
 
+def signal_group(proc, sig: int) -> None:
+    """Signal a node's whole process group (``ros2 run`` and the node it started); gone already is fine."""
+    try:
+        os.killpg(proc.pid, sig)
+    except ProcessLookupError:
+        pass
+
+
 def ros2_command() -> str:
     return shutil.which("ros2") or os.path.join(os.path.dirname(sys.executable), "ros2")
 

@@ -22,7 +22,7 @@ from pathlib import Path
 from vkd_env.envs import spec
 from vkd_env.errors import VkdError
 from vkd_train.bags.provenance import build as provenance
-from vkd_train.launch.processes import check_namespace, namespace_args, private_domain, ros2_command
+from vkd_train.launch.processes import check_namespace, namespace_args, private_domain, ros2_command, signal_group
 
 
 def run(args: argparse.Namespace) -> int:
@@ -74,13 +74,6 @@ def run(args: argparse.Namespace) -> int:
 CLOSE_WAIT_S = 120.0
 
 
-def _stop_group(p: subprocess.Popen, sig: int) -> None:
-    try:
-        os.killpg(p.pid, sig)  # the node and the `ros2 run` that started it
-    except ProcessLookupError:
-        pass
-
-
 def _record(args, teacher: Path, out: Path, steps, env: dict, prov: str, ros2: str, ns: list, stop) -> int:
     """Start the recorder and env_node, follow the recorder to the end (or to ``stop``); the exit code."""
     from tqdm import tqdm
@@ -119,11 +112,11 @@ def _record(args, teacher: Path, out: Path, steps, env: dict, prov: str, ros2: s
             # node is told here (the recorder treats any number of SIGINTs as one)
             for p in (recorder, env_node):
                 if p.poll() is None:
-                    _stop_group(p, signal.SIGINT)
+                    signal_group(p, signal.SIGINT)
             try:
                 code = recorder.wait(timeout=CLOSE_WAIT_S)
             except subprocess.TimeoutExpired:
-                _stop_group(recorder, signal.SIGKILL)
+                signal_group(recorder, signal.SIGKILL)
                 code = recorder.wait()
             reader.join(timeout=5)
             bar.close()
@@ -136,7 +129,7 @@ def _record(args, teacher: Path, out: Path, steps, env: dict, prov: str, ros2: s
             try:
                 env_node.wait(timeout=20)
             except subprocess.TimeoutExpired:
-                _stop_group(env_node, signal.SIGKILL)
+                signal_group(env_node, signal.SIGKILL)
                 env_node.wait()
             Path(env_log.name).unlink(missing_ok=True)
             return 130
@@ -146,11 +139,11 @@ def _record(args, teacher: Path, out: Path, steps, env: dict, prov: str, ros2: s
         bar.close()
     if env_node.poll() is None:
         if steps:
-            _stop_group(env_node, signal.SIGINT)  # it serves forever in --steps mode
+            signal_group(env_node, signal.SIGINT)  # it serves forever in --steps mode
         try:
             env_node.wait(timeout=10)
         except subprocess.TimeoutExpired:
-            _stop_group(env_node, signal.SIGINT)
+            signal_group(env_node, signal.SIGINT)
             env_node.wait(timeout=10)
     if code != 0:
         tail = "".join(lines[-8:])

@@ -18,7 +18,7 @@ from pathlib import Path
 
 from vkd_env.dds import use_vkd_profile
 from vkd_env.errors import VkdError
-from vkd_train.launch.processes import check_namespace, namespace_args, private_domain, ros2_command
+from vkd_train.launch.processes import check_namespace, namespace_args, private_domain, ros2_command, signal_group
 
 
 class LoopStopped(Exception):
@@ -164,10 +164,7 @@ class RosLoop:
     @staticmethod
     def kill(proc: subprocess.Popen, sig: int = signal.SIGKILL) -> None:
         """Signal a node's whole process group (``ros2 run`` and the node it started)."""
-        try:
-            os.killpg(proc.pid, sig)
-        except ProcessLookupError:
-            pass
+        signal_group(proc, sig)
 
     def _on_episode(self, msg) -> None:
         for s in msg.status:
